@@ -1,0 +1,33 @@
+"""The field protocol every renderer input follows.
+
+A field is a torch module mapping points ``(P, 3)`` (in the field's own frame) to signed
+distances ``(P,)``: negative inside, positive outside, zero on the surface. It is
+differentiable in its parameters and in the points. The renderer counts every point it
+passes to a field, so a field must not be called behind the renderer's back.
+"""
+from __future__ import annotations
+
+import torch
+
+
+class Field(torch.nn.Module):
+    """Base class: subclasses implement ``forward(points) -> sdf``.
+
+    Optional hooks:
+    - ``intersect(origins, dirs) -> t``: closed-form first hit along unit rays (tests' truth).
+    - ``for_marching(dtype) -> Field``: a graph-free copy tuned for the no-grad march
+      (e.g. a decoder with its code folded into biases, cast to bf16). Default: ``self``.
+    """
+
+    def forward(self, points: torch.Tensor) -> torch.Tensor:  # points [P, 3] -> [P]
+        raise NotImplementedError
+
+    def intersect(self, origins: torch.Tensor, dirs: torch.Tensor) -> torch.Tensor:
+        """First ``t >= 0`` with ``f(o + t d) = 0``; ``inf`` where the ray misses.
+
+        origins, dirs: [N, 3], dirs unit length. Returns [N].
+        """
+        raise NotImplementedError(f"{type(self).__name__} has no closed-form intersection")
+
+    def for_marching(self, dtype: torch.dtype) -> "Field":
+        return self

@@ -1,0 +1,94 @@
+"""Losses on rendered outputs (DIST section 4 and its multi-view experiments).
+
+Every loss returns a scalar that stays finite when nothing is hit or nothing is observed
+(empty selections give 0 with a graph attached, so ``backward`` still works).
+"""
+from __future__ import annotations
+
+import torch
+
+from .camera import Camera
+from .renderer import RenderOutput
+
+
+def _mean(x: torch.Tensor, m: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    """Mean of x over the boolean selection m; a zero tied to ``like``'s graph if m is empty."""
+    n = m.sum()
+    if n == 0:
+        return (like * 0).sum()
+    return torch.where(m, x, torch.zeros_like(x)).sum() / n
+
+
+def valid_depth(depth: torch.Tensor) -> torch.Tensor:
+    """Observed depth is missing where 0 or NaN (DESIGN.md)."""
+    return torch.isfinite(depth) & (depth > 0)
+
+
+def depth_loss(out: RenderOutput, depth: torch.Tensor, kind: str = "l1") -> torch.Tensor:
+    """Rendered vs observed z-depth over pixels both hit and observed.
+
+    depth: [B, H, W] (dense or sparse: 0/NaN = missing), or [B, N] matching ``uv`` renders.
+    """
+    m = valid_depth(depth) & out.hit
+    obs = torch.where(m, depth, torch.zeros_like(depth))
+    r = out.depth - obs
+    r = r.abs() if kind == "l1" else r * r
+    return _mean(r, m, out.depth)
+
+
+def silhouette_loss(out: RenderOutput, mask: torch.Tensor, margin: float = 1e-2) -> torch.Tensor:
+    """DIST's silhouette loss on the smallest f along each ray.
+
+    Object pixels the render misses pull that value down to 0 (``relu(f_min)``); background
+    pixels it hits push their surface value up (``relu(margin - f_min)``: a hit has f ~ 0, so
+    the margin, above any convergence threshold, keeps the gradient alive).
+    mask: [B, H, W] (or [B, N]) bool. Averaged over all pixels.
+    """
+    mask = mask.bool()
+    f = out.min_sdf
+    loss = torch.where(mask & ~out.hit, torch.relu(f), torch.zeros_like(f))
+    loss = loss + torch.where(~mask & out.hit, torch.relu(margin - f), torch.zeros_like(f))
+    return loss.mean()
+
+
+def normal_loss(out: RenderOutput, normal: torch.Tensor, valid: torch.Tensor | None = None) -> torch.Tensor:
+    """1 - cosine between rendered and observed world-frame normals [B, H, W, 3]."""
+    m = out.hit & (normal.norm(dim=-1) > 0.5)
+    if valid is not None:
+        m = m & valid.bool()
+    cos = (out.normal * normal).sum(-1)
+    return _mean(1 - cos, m, out.normal)
+
+
+def sample_image(img: torch.Tensor, uv: torch.Tensor, mode: str = "bilinear") -> torch.Tensor:
+    """Sample img [B, H, W, C] at pixel coordinates uv [B, N, 2] -> [B, N, C] (zeros outside)."""
+    B, H, W, C = img.shape
+    grid = torch.stack([uv[..., 0] / W * 2 - 1, uv[..., 1] / H * 2 - 1], -1)[:, None]  # [B, 1, N, 2]
+    s = torch.nn.functional.grid_sample(img.permute(0, 3, 1, 2), grid.to(img.dtype), mode=mode, align_corners=False)
+    return s[:, :, 0].permute(0, 2, 1)
+
+
+def warp_loss(out1: RenderOutput, cam2: Camera, img1: torch.Tensor, img2: torch.Tensor,
+              depth2: torch.Tensor, agree: float = 1e-3) -> torch.Tensor:
+    """Two-view photometric consistency (DIST's multi-view loss).
+
+    out1: render of view 1 (with grad); cam2: view 2 (B views paired with out1's);
+    img1, img2: [B, H, W, C] colours; depth2: [B, H, W] depth rendered in view 2 without
+    grad. View-1 hits are projected into view 2; a point counts only where its depth agrees
+    with view 2's render (squared difference < ``agree``: the occlusion test) and it lands
+    inside the image. L1 between view 1's colour and view 2's bilinear sample.
+    """
+    B, H, W, C = img1.shape
+    pts = out1.points.reshape(B, -1, 3)
+    uv2, z2 = cam2.project(pts)
+    d2 = sample_image(depth2[..., None], uv2.detach(), mode="nearest")[..., 0]
+    inside = (uv2[..., 0] >= 0) & (uv2[..., 0] <= W) & (uv2[..., 1] >= 0) & (uv2[..., 1] <= H) & (z2 > 0)
+    vis = out1.hit.reshape(B, -1) & inside & (d2 > 0) & ((z2.detach() - d2) ** 2 < agree)
+    c2 = sample_image(img2, uv2)
+    c1 = img1.reshape(B, -1, C)
+    return _mean((c1 - c2).abs().mean(-1), vis, pts)
+
+
+def code_regularizer(code: torch.Tensor, sigma: float = 1.0) -> torch.Tensor:
+    """DeepSDF's prior on the shape code: mean(z^2) / sigma^2."""
+    return (code * code).mean() / (sigma * sigma)

@@ -1,0 +1,200 @@
+"""Differentiable depth, normals and silhouette from a sphere-traced field.
+
+``render(field, cams, cfg)`` marches without a graph (``tracer.trace``), then restores
+gradients with one differentiable step at each ray's stopping point:
+
+- ``implicit``: the exact first-order surface-point derivative (IDR),
+  ``t = t0 - (f(x0) - f(x0).detach()) / (grad f(x0) . v)``; x0 = o + t0 v carries the camera
+  gradient, and the denominator is clipped away from zero (sign kept) at grazing angles;
+- ``dist``: DIST's practical gradient, ``t = t0 + ratio * sum_k (f(x_k) - f(x_k).detach())``
+  over the K marched samples with the smallest |f|; no 1 / (grad f . v) factor, so the
+  direction is right but the magnitude is not the exact derivative.
+
+The silhouette value is f at the point of smallest |f| along the ray (DIST): a hit ray's
+point is its surface point; a ray that never entered the bounding sphere uses the sphere
+point nearest to it plus its distance from the sphere, so the value stays finite and still
+pulls the ray toward the object.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import torch
+
+from .camera import Camera
+from .tracer import TracerConfig, ray_sphere, trace
+
+
+@dataclass
+class RenderStats:
+    queries: int  # every point the field evaluated (march + differentiable step)
+    march_queries: int  # points evaluated by the march alone (DIST's #query)
+    steps: int  # march iterations
+    seconds: float  # wall time of the whole render
+    hits: int
+
+
+@dataclass
+class RenderOutput:
+    """Images [B, H, W, ...] (or [B, N, ...] when rendered at pixel coordinates ``uv``)."""
+
+    depth: torch.Tensor  # z-depth in the camera frame; 0 where nothing was hit
+    hit: torch.Tensor  # bool
+    normal: torch.Tensor  # [..., 3] world-frame unit normals; 0 where nothing was hit
+    min_abs_sdf: torch.Tensor  # |min_sdf|
+    min_sdf: torch.Tensor  # signed f at the smallest-|f| point of each ray (silhouette)
+    points: torch.Tensor  # [..., 3] world surface points (differentiable); 0 where missed
+    dist: torch.Tensor  # distance along the ray; 0 where missed
+    stats: RenderStats
+
+
+def safe_normalize(v: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
+    """v / |v| with a bounded derivative where |v| = 0 (a field's gradient can vanish)."""
+    return v / torch.sqrt((v * v).sum(-1, keepdim=True) + eps * eps)
+
+
+def _guard(gv: torch.Tensor, eps: float) -> torch.Tensor:
+    # Sign-preserving clip: a front-facing hit has grad f . v < 0; a zero counts as front.
+    return torch.where(gv > 0, gv.clamp_min(eps), -(gv.abs().clamp_min(eps)))
+
+
+def render(field, cams: Camera, cfg: TracerConfig | None = None, uv: torch.Tensor | None = None,
+           silhouette: bool = True, normals: bool = True) -> RenderOutput:
+    """Render ``field`` (world frame) seen by ``cams``.
+
+    uv: optional pixel coordinates [B, N, 2] to render instead of the whole image (sparse
+    depth, photometric warps); coarse-to-fine needs a full image and is skipped then.
+    silhouette / normals: skip those outputs' extra field queries when they are not needed.
+    """
+    start = time.perf_counter()
+    cfg = cfg or TracerConfig.preset("dist")
+    if cfg.gradient not in ("dist", "implicit"):
+        raise ValueError(f"gradient must be 'dist' or 'implicit', got {cfg.gradient!r}")
+    res, _ = trace(field, cams, cfg, uv)
+    queries = res.queries
+    H, W = cams.size
+    shape = (cams.B, H, W) if uv is None else (cams.B, uv.shape[1])
+    want_grad = torch.is_grad_enabled()
+
+    o, d, dz = cams.rays(uv)
+    o, d, dz = o.reshape(-1, 3), d.reshape(-1, 3), dz.reshape(-1)
+    N = o.shape[0]
+    dtype = o.dtype
+    hit = res.hit
+    h = hit.nonzero()[:, 0]
+    t0 = res.t.to(dtype)
+
+    t = torch.zeros(N, dtype=dtype, device=o.device)
+    nrm = torch.zeros(N, 3, dtype=dtype, device=o.device)
+    min_sdf = torch.zeros(N, dtype=dtype, device=o.device)
+
+    with torch.enable_grad():
+        if h.numel() and (normals or want_grad or silhouette):
+            oh, dh = o[h], d[h]
+            th0 = t0[h]
+            f0, g = _surface_eval(field, oh, dh, th0, want_grad)
+            queries += h.numel()
+            gv = (g.detach() * dh.detach()).sum(-1)
+            # Only converged hits are refined: a clipped hit (inside the object at the bounding
+            # sphere) has |f| far above any threshold and no nearby surface to step to.
+            near = f0.detach().abs() <= cfg.refine_max
+            graze = (near & (gv.abs() < cfg.refine_guard)).nonzero()[:, 0] if cfg.refine else gv[:0].long()
+            if graze.numel():
+                # Grazing hits (silhouettes, edges) stop up to threshold / |grad f . v| short of
+                # the surface: a few validated Newton steps, then the differentiable value again.
+                tg, n = _refine_grazing(field, oh[graze].detach(), dh[graze].detach(), th0[graze], f0[graze].detach(), gv[graze])
+                queries += n + graze.numel()
+                th0 = th0.index_put((graze,), tg)
+                fg, gg = _surface_eval(field, oh[graze], dh[graze], tg, want_grad)
+                f0, g = f0.index_put((graze,), fg), g.index_put((graze,), gg)
+                gv = gv.index_put((graze,), (gg.detach() * dh[graze].detach()).sum(-1))
+            # One Newton step along the ray from the gradient already needed for normals: the
+            # march stops at |f| < threshold, which at oblique incidence leaves threshold / cos.
+            t_ref = th0 - torch.where(near, f0.detach(), torch.zeros_like(f0)) / _guard(gv, cfg.refine_guard) if cfg.refine else th0
+            if want_grad and cfg.gradient == "implicit":
+                th = t_ref - (f0 - f0.detach()) / _guard(gv, cfg.grad_guard)
+            elif want_grad:
+                th, n = _dist_depth(field, oh, dh, t_ref, res, h, cfg, dtype)
+                queries += n
+            else:
+                th = t_ref
+            t = t.index_put((h,), th)
+            nrm = nrm.index_put((h,), safe_normalize(g))
+            min_sdf = min_sdf.index_put((h,), f0)
+        elif h.numel():
+            t = t.index_put((h,), t0[h])
+
+        m = (~hit).nonzero()[:, 0]
+        if m.numel():
+            if silhouette:
+                ms, n = _miss_sdf(field, o[m], d[m], res.t_min[m].to(dtype), cfg)
+                queries += n
+                min_sdf = min_sdf.index_put((m,), ms if want_grad else ms.detach())
+            else:
+                min_sdf = min_sdf.index_put((m,), res.abs_min[m].to(dtype))
+
+    if not want_grad:
+        t, nrm, min_sdf = t.detach(), nrm.detach(), min_sdf.detach()
+    hf = hit.to(dtype)
+    pts = (o + t[:, None] * d) * hf[:, None]
+    out = RenderOutput(
+        depth=(t * dz * hf).reshape(shape),
+        hit=hit.reshape(shape),
+        normal=nrm.reshape(*shape, 3),
+        min_abs_sdf=min_sdf.abs().reshape(shape),
+        min_sdf=min_sdf.reshape(shape),
+        points=pts.reshape(*shape, 3),
+        dist=t.reshape(shape),
+        stats=None,
+    )
+    out.stats = RenderStats(queries, res.queries, res.steps, time.perf_counter() - start, int(h.numel()))
+    return out
+
+
+def _surface_eval(field, o, d, t, want_grad: bool):
+    """f and grad f at o + t d ([M]); with ``want_grad`` both keep their graphs (normal loss)."""
+    x = o + t[:, None] * d
+    if not x.requires_grad:
+        x = x.detach().requires_grad_(True)
+    f = field(x).to(o.dtype)
+    (g,) = torch.autograd.grad(f.sum(), x, create_graph=want_grad)
+    if not want_grad:
+        f, g = f.detach(), g.detach()
+    return f, g
+
+
+def _refine_grazing(field, o, d, t, f, gv, iters: int = 3, guard: float = 1e-4, max_step: float = 0.05):
+    """Newton steps along the ray, each kept only if it lowers |f|; returns (t [M], queries)."""
+    n = 0
+    for _ in range(iters):
+        tn = t - (f / _guard(gv, guard)).clamp(-max_step, max_step)
+        fn, gn = _surface_eval(field, o, d, tn, False)
+        n += t.numel()
+        ok = fn.abs() < f.abs()
+        t, f, gv = torch.where(ok, tn, t), torch.where(ok, fn, f), torch.where(ok, (gn * d).sum(-1), gv)
+    return t, n
+
+
+def _dist_depth(field, oh, dh, t0h, res, h, cfg: TracerConfig, dtype):
+    """DIST's practical depth gradient over the buffer of smallest-|f| samples."""
+    bt = res.buf_t[h].to(dtype)  # [M, K]
+    valid = torch.isfinite(res.buf_f[h])
+    xk = oh[:, None, :] + bt[..., None] * dh[:, None, :]
+    fk = field(xk[valid]).to(dtype)
+    resid = torch.zeros_like(bt).index_put((valid.nonzero(as_tuple=True)), fk - fk.detach())
+    return t0h + cfg.dist_ratio * resid.sum(-1), int(valid.sum())
+
+
+def _miss_sdf(field, o, d, t_min, cfg: TracerConfig):
+    """Differentiable silhouette value of rays that hit nothing; returns (values [M], queries)."""
+    _, _, ok = ray_sphere(o.detach(), d.detach(), cfg.bound_radius, cfg.bound_center)
+    x = o + t_min[:, None] * d
+    c = torch.as_tensor(cfg.bound_center, dtype=o.dtype, device=o.device)
+    # Rays that never entered the bounding sphere: nearest sphere point plus the gap to it.
+    r = (x - c).norm(dim=-1, keepdim=True).clamp_min(1e-12)
+    on_sphere = c + (x - c) / r * cfg.bound_radius
+    gap = (r[:, 0] - cfg.bound_radius).clamp_min(0)
+    x = torch.where(ok[:, None], x, on_sphere)
+    f = field(x).to(o.dtype)
+    return torch.where(ok, f, f + gap), x.shape[0]

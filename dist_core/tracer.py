@@ -1,0 +1,568 @@
+"""Sphere tracing with every scheduling trick of DIST's feedforward table.
+
+The march runs under ``no_grad`` on a (possibly bf16) marching copy of the field and only
+finds where each ray stops; the renderer then restores gradients with one differentiable
+step (see ``render.py``). Per-ray logic, shared by all schedules:
+
+- start at the ray's entry into the bounding sphere (or at the camera when it is inside);
+- step by ``alpha * clamp(|f|, clamp)`` (``alpha > 1`` = aggressive marching). An aggressive
+  step is only guaranteed free of surface for its first ``1 / alpha``; if the value at the new
+  point is too small to cover the unchecked rest (``f < (alpha - 1) * step``) the step is
+  rejected and the ray goes back to the safe point, so thin parts are not tunnelled through;
+- a sign change brackets the surface, which is then refined by regula falsi (Illinois): this
+  converges for fields that over-estimate distance and after overshoots, where DIST's
+  step-back oscillates;
+- stop at ``|f| < threshold`` (hit) or past the bounding sphere (miss).
+
+Schedules: ``naive`` loops over rays in Python (a reference and the ablation's first row);
+otherwise all rays advance together, ``dynamic`` evaluates only rays still marching, and
+coarse-to-fine marches at image scales (e.g. 4, 2, 1) and splits each ray into its 2x2 children.
+"""
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field, replace
+
+import torch
+
+ACTIVE, HIT, MISS = 0, 1, 2
+
+
+@dataclass
+class TracerConfig:
+    max_steps: int = 50  # field evaluations per ray in the march, over all scales
+    threshold: float = 5e-5  # convergence |f| < threshold
+    bound_radius: float = 1.0  # bounding sphere (canonical unit sphere by default)
+    bound_center: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    naive: bool = False  # per-ray Python loop (tiny images only)
+    dynamic: bool = True  # converged and escaped rays leave the batch
+    aggressive: float = 1.0  # step ratio alpha; 1 = plain sphere tracing
+    clamp: float = math.inf  # largest |f| used for a step (DeepSDF's clamp: 0.1)
+    c2f_scales: tuple[int, ...] = ()  # e.g. (4, 2, 1): coarse-to-fine image scales
+    c2f_steps: tuple[int, ...] = ()  # steps at every scale but the last, e.g. (3, 3)
+    march_dtype: str = "float32"  # "float32", "bfloat16" or "auto" (bf16 where fast)
+    coarse_threshold: float = 5e-4  # convergence threshold of a bf16 march
+    finish_steps: int = 6  # float32 steps refining a bf16 march's hits
+    gradient: str = "dist"  # "dist" (DIST's practical gradient) or "implicit" (exact)
+    dist_buffer: int = 5  # samples with smallest |f| re-queried by the dist gradient
+    dist_ratio: float = 1.5  # DIST's factor on the re-queried residuals
+    grad_guard: float = 1e-3  # least |grad f . v| in the implicit gradient (grazing rays)
+    refine: bool = True  # final Newton step along the ray at each hit (no extra queries)
+    refine_guard: float = 0.02  # least |grad f . v| in that step: bounds it at grazing rays
+    refine_max: float = 1e-3  # only hits with |f| below this are refined
+    chunk: int = 1 << 16  # points per field call in the march
+
+    @classmethod
+    def preset(cls, name: str, **overrides) -> "TracerConfig":
+        if name not in _PRESETS:
+            raise ValueError(f"unknown tracer preset {name!r}; known: {', '.join(_PRESETS)}")
+        return replace(_PRESETS[name], **overrides)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+_PAPER = dict(threshold=5e-5, bound_radius=1.0, clamp=0.1, max_steps=50)
+_PRESETS: dict[str, TracerConfig] = {
+    "naive": TracerConfig(naive=True, dynamic=False, **_PAPER),
+    "parallel": TracerConfig(dynamic=False, **_PAPER),
+    "dynamic": TracerConfig(dynamic=True, **_PAPER),
+    "aggressive": TracerConfig(dynamic=True, aggressive=1.5, **_PAPER),
+    "dist": TracerConfig(dynamic=True, aggressive=1.5, c2f_scales=(4, 2, 1), c2f_steps=(3, 3), **_PAPER),
+    "dist100": TracerConfig(dynamic=True, aggressive=1.5, c2f_scales=(4, 2, 1), c2f_steps=(3, 3), **{**_PAPER, "max_steps": 100}),
+    # Ours: bf16 march (where the CPU has it) with a float32 finish, coarse-to-fine from 8x.
+    "fast": TracerConfig(
+        dynamic=True, aggressive=1.5, c2f_scales=(8, 4, 2, 1), c2f_steps=(3, 2, 2),
+        march_dtype="auto", **_PAPER,
+    ),
+    # Converged reference for accuracy measurements: plain steps, tight threshold.
+    "reference": TracerConfig(dynamic=True, aggressive=1.0, max_steps=1000, threshold=1e-6, bound_radius=1.0, clamp=0.1),
+}
+
+
+@dataclass
+class TraceResult:
+    """Where each ray stopped. All [N] unless noted; t is distance along the unit ray."""
+
+    t: torch.Tensor
+    hit: torch.Tensor  # bool
+    t_min: torch.Tensor  # t of the smallest |f| seen (silhouette)
+    abs_min: torch.Tensor  # that smallest |f|
+    buf_t: torch.Tensor | None  # [N, K] t of the K samples with smallest |f| (dist gradient)
+    buf_f: torch.Tensor | None  # [N, K] their |f|; inf marks unused slots
+    queries: int
+    steps: int
+
+
+def ray_sphere(o: torch.Tensor, d: torch.Tensor, radius: float, center=(0.0, 0.0, 0.0)):
+    """Entry/exit distances of unit rays o, d [N, 3] with a sphere; misses get inf."""
+    c = torch.as_tensor(center, dtype=o.dtype, device=o.device)
+    oc = o - c
+    b = (oc * d).sum(-1)
+    disc = b * b - ((oc * oc).sum(-1) - radius * radius)
+    ok = disc > 0
+    s = torch.where(ok, disc, torch.zeros_like(disc)).sqrt()
+    inf = torch.full_like(b, math.inf)
+    t0 = torch.where(ok, -b - s, inf)
+    t1 = torch.where(ok, -b + s, inf)
+    return t0, t1, ok & (t1 > 0)
+
+
+class _Counter:
+    """Counts every point handed to the field (stats.queries is exact by construction)."""
+
+    def __init__(self, field, chunk: int):
+        self.field, self.chunk, self.n = field, chunk, 0
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        self.n += x.shape[0]
+        if x.shape[0] <= self.chunk:
+            return self.field(x).to(x.dtype)
+        return torch.cat([self.field(c).to(x.dtype) for c in x.split(self.chunk)])
+
+
+def resolve_march_dtype(cfg: TracerConfig, device: torch.device) -> torch.dtype:
+    if cfg.march_dtype == "float32":
+        return torch.float32
+    if cfg.march_dtype == "bfloat16":
+        return torch.bfloat16
+    if cfg.march_dtype == "auto":
+        return torch.bfloat16 if bf16_fast(device) else torch.float32
+    raise ValueError(f"march_dtype must be float32, bfloat16 or auto, got {cfg.march_dtype!r}")
+
+
+def bf16_fast(device: torch.device) -> bool:
+    """bf16 matmuls beat fp32 only with native support (AVX512-BF16/AMX on CPU, sm80+ GPUs)."""
+    device = torch.device(device)
+    if device.type == "cuda":
+        return torch.cuda.is_bf16_supported()
+    if device.type != "cpu" or "AVX512" not in torch.backends.cpu.get_cpu_capability():
+        return False
+    try:
+        with open("/proc/cpuinfo") as f:
+            flags = f.read()
+    except OSError:
+        return False
+    return "amx_bf16" in flags or "avx512_bf16" in flags
+
+
+class _Rays:
+    """Flat per-ray marching state (every tensor [N] unless noted)."""
+
+    def __init__(self, o, d, t_start, t_far, clip_start, K, like=None):
+        N = o.shape[0]
+        dev = o.device
+        f32 = dict(dtype=o.dtype, device=dev)
+        self.o, self.d = o, d
+        self.t = t_start.clone()
+        self.t_entry = t_start.clone()  # where the ray enters the bounding sphere (or 0)
+        self.t_far = t_far
+        self.status = torch.full((N,), ACTIVE, dtype=torch.int8, device=dev)
+        self.s0 = torch.ones(N, **f32)  # side of the surface the march started on
+        self.first = torch.ones(N, dtype=torch.bool, device=dev)  # root ray, not yet evaluated
+        self.clip_start = clip_start  # starts on the bounding sphere (camera outside it)
+        self.has_lo = torch.zeros(N, dtype=torch.bool, device=dev)
+        self.t_lo = torch.zeros(N, **f32)
+        self.f_lo = torch.zeros(N, **f32)
+        self.bracket = torch.zeros(N, dtype=torch.bool, device=dev)
+        self.t_hi = torch.zeros(N, **f32)
+        self.f_hi = torch.zeros(N, **f32)
+        self.side = torch.zeros(N, dtype=torch.int8, device=dev)  # Illinois: last end replaced
+        self.safe = torch.zeros(N, **f32)  # guaranteed-free part of the last step
+        self.pending = torch.zeros(N, dtype=torch.bool, device=dev)  # last step was aggressive
+        self.t_min = t_start.clone()
+        self.abs_min = torch.full((N,), math.inf, **f32)
+        # Coarse-to-fine: the child rays of this ray are free of surface up to t_cs (see
+        # _step); lat is their angular offset from this ray, None at the finest scale.
+        self.t_cs = t_start.clone()
+        self.lat = None
+        self.K = K
+        self.buf_t = torch.zeros(N, K, **f32) if K else None
+        self.buf_f = torch.full((N, K), math.inf, **f32) if K else None
+
+    FIELDS = ("o", "d", "t", "t_entry", "t_far", "status", "s0", "first", "clip_start", "has_lo", "t_lo", "f_lo",
+              "bracket", "t_hi", "f_hi", "side", "safe", "pending", "t_min", "abs_min", "buf_t", "buf_f",
+              "t_cs", "lat")
+
+    def take(self, idx):
+        new = object.__new__(_Rays)
+        for k in self.FIELDS:
+            v = getattr(self, k)
+            setattr(new, k, None if v is None else v[idx])
+        new.K = self.K
+        return new
+
+
+def _step(S: _Rays, idx: torch.Tensor, f: torch.Tensor, cfg: TracerConfig, threshold: float) -> None:
+    """Advance rays ``idx`` of S given f at their current points (in place)."""
+    t = S.t[idx]
+    s0 = S.s0[idx]
+    first = S.first[idx]
+    # The first value of a root ray fixes the side it marches on; a ray entering the bounding
+    # sphere inside the object hits the sphere itself (the sphere closes clipped shapes).
+    t_entry = S.t_entry[idx]
+    clip_hit = S.clip_start[idx] & (t <= t_entry) & (f < 0)
+    s0 = torch.where(first, torch.where(f < 0, -torch.ones_like(f), torch.ones_like(f)), s0)
+    s0 = torch.where(clip_hit, torch.ones_like(s0), s0)
+    S.s0[idx] = s0
+    S.first[idx] = False
+    sf = s0 * f
+    af = f.abs()
+
+    better = af < S.abs_min[idx]
+    S.abs_min[idx] = torch.where(better, af, S.abs_min[idx])
+    S.t_min[idx] = torch.where(better, t, S.t_min[idx])
+    if S.K:
+        bt, bf = S.buf_t[idx], S.buf_f[idx]
+        worst, wi = bf.max(-1)
+        ins = af < worst
+        rows = ins.nonzero()[:, 0]
+        bt[rows, wi[rows]] = t[rows]
+        bf[rows, wi[rows]] = af[rows]
+        S.buf_t[idx], S.buf_f[idx] = bt, bf
+
+    if S.lat is not None:
+        # A sample's free ball of radius |f| also clears a chord of each child ray, which runs
+        # at lateral distance lat * t. Extending the children's free stretch only while the
+        # chords overlap keeps it a guarantee: children start there and cannot tunnel.
+        # The radius is clamped like a step: fields that over-estimate distance would
+        # otherwise clear the children straight through the object.
+        cs = S.t_cs[idx]
+        delta = S.lat[idx] * t
+        rad = af.clamp(max=cfg.clamp)
+        half = (rad * rad - delta * delta).clamp_min(0).sqrt()
+        grow = (sf > 0) & (rad > delta) & (t - half <= cs)
+        S.t_cs[idx] = torch.where(grow, torch.maximum(cs, t + half), cs)
+
+    has_lo, bracket, pending = S.has_lo[idx], S.bracket[idx], S.pending[idx]
+    t_lo, f_lo, t_hi, f_hi = S.t_lo[idx], S.f_lo[idx], S.t_hi[idx], S.f_hi[idx]
+    side, safe = S.side[idx], S.safe[idx]
+
+    alpha = cfg.aggressive
+    # Guard of aggressive marching: the new point's ball must cover the unchecked stretch.
+    # A point that fails it is not trusted even when |f| is small (it may lie behind a thin
+    # part, or inside it near the far face).
+    unsafe = pending & ~bracket & (sf < (alpha - 1) * safe)
+    conv = ((af < threshold) & ~unsafe) | clip_hit
+    crossed = ~conv & (sf < 0)
+    same = ~conv & ~crossed
+    reject = same & unsafe
+    new_t = torch.where(reject, t_lo + safe, t)
+    new_pending = pending & ~reject
+
+    # New bracket or an updated end (Illinois halves the stale end's value to keep converging).
+    into = crossed & (has_lo | bracket)
+    up_hi = into
+    up_lo = same & bracket
+    f_lo = torch.where(up_hi & (side == 1), f_lo * 0.5, f_lo)
+    f_hi = torch.where(up_lo & (side == -1), f_hi * 0.5, f_hi)
+    t_hi = torch.where(up_hi, t, t_hi)
+    f_hi = torch.where(up_hi, sf, f_hi)
+    t_lo = torch.where(up_lo, t, t_lo)
+    f_lo = torch.where(up_lo, sf, f_lo)
+    side = torch.where(up_hi, torch.ones_like(side), torch.where(up_lo, -torch.ones_like(side), side))
+    bracket = bracket | into
+    denom = f_lo - f_hi
+    sec = t_lo + f_lo * (t_hi - t_lo) / torch.where(denom > 0, denom, torch.ones_like(denom))
+    new_t = torch.where(bracket & (up_hi | up_lo), sec, new_t)
+    narrow = bracket & ((t_hi - t_lo) < 1e-7)
+
+    # A crossing with no point behind it (a coarse-to-fine child started inside): step back.
+    back = crossed & ~has_lo & ~bracket
+    new_t = torch.where(back, torch.maximum(t + sf, t_entry), new_t)
+
+    # Ordinary (or aggressive) step from an accepted point.
+    adv = same & ~reject & ~bracket
+    step = sf.clamp(max=cfg.clamp)
+    t_lo = torch.where(adv, t, t_lo)
+    f_lo = torch.where(adv, sf, f_lo)
+    has_lo = has_lo | adv
+    t_far = S.t_far[idx]
+    escaped = adv & (t + step > t_far)
+    nt = torch.minimum(t + alpha * step, t_far)
+    new_t = torch.where(adv, nt, new_t)
+    new_pending = torch.where(adv, torch.full_like(new_pending, alpha > 1), new_pending)
+    safe = torch.where(adv, step, safe)
+
+    # A step too small to move t in this precision (far cameras in float32) has converged.
+    conv = conv | (adv & (nt == t) & ~escaped)
+    status = S.status[idx]
+    status = torch.where(conv | narrow, torch.full_like(status, HIT), status)
+    status = torch.where(escaped & ~conv, torch.full_like(status, MISS), status)
+    new_t = torch.where(conv, t, new_t)
+    new_t = torch.where(narrow & ~conv, sec, new_t)
+
+    S.t[idx] = new_t
+    S.status[idx] = status
+    S.has_lo[idx], S.bracket[idx], S.pending[idx] = has_lo, bracket, new_pending
+    S.t_lo[idx], S.f_lo[idx], S.t_hi[idx], S.f_hi[idx] = t_lo, f_lo, t_hi, f_hi
+    S.side[idx], S.safe[idx] = side, safe
+
+
+def _march(S: _Rays, F: _Counter, cfg: TracerConfig, steps: int, threshold: float, dynamic: bool) -> int:
+    """Run ``steps`` evaluations over the rays of S; returns the steps taken."""
+    # Rays that never entered the bounding sphere are not marched by any schedule.
+    live = (S.status != MISS).nonzero()[:, 0]
+    taken = 0
+    for _ in range(steps):
+        act = (S.status == ACTIVE).nonzero()[:, 0]
+        if dynamic and act.numel() == 0:
+            break
+        if dynamic:
+            x = S.o[act] + S.t[act, None] * S.d[act]
+            f = F(x)
+        else:
+            # Parallel without dynamic batching evaluates every ray every step, as in DIST's table.
+            f_live = F(S.o[live] + S.t[live, None] * S.d[live])
+            f = torch.empty_like(S.t)
+            f[live] = f_live
+            f = f[act]
+        _step(S, act, f, cfg, threshold)
+        taken += 1
+    return taken
+
+
+def _finish_state(S: _Rays):
+    """Unfinished bracketed rays take the secant estimate and count as hits."""
+    # t already holds the last secant estimate.
+    S.status[(S.status == ACTIVE) & S.bracket] = HIT
+    return S
+
+
+def _grid_children(ij: torch.Tensor, Hs: int, Ws: int, ratio: int):
+    """Children of pixels ``ij`` [M, 2] one scale finer: parent index [M'] and child ij [M', 2]."""
+    offs = torch.stack(torch.meshgrid(torch.arange(ratio), torch.arange(ratio), indexing="ij"), -1).reshape(-1, 2).to(ij.device)
+    child = (ij[:, None, :] * ratio + offs[None]).reshape(-1, 2)
+    parent = torch.arange(ij.shape[0], device=ij.device).repeat_interleave(offs.shape[0])
+    ok = (child[:, 0] < Hs) & (child[:, 1] < Ws)
+    return parent[ok], child[ok]
+
+
+def _block_centres(ij: torch.Tensor, scale: int, H: int, W: int) -> torch.Tensor:
+    """Pixel-coordinate centres (u, v) of the full-resolution blocks of pixels ``ij`` at ``scale``."""
+    i0, j0 = ij[:, 0] * scale, ij[:, 1] * scale
+    i1, j1 = (i0 + scale).clamp(max=H), (j0 + scale).clamp(max=W)
+    return torch.stack([(j0 + j1) / 2.0, (i0 + i1) / 2.0], -1)
+
+
+def trace(field, cams, cfg: TracerConfig, uv: torch.Tensor | None = None) -> tuple[TraceResult, tuple]:
+    """March rays of ``cams`` (all pixels, or pixel coordinates ``uv`` [B, N, 2]) without grad.
+
+    Returns the TraceResult for the B*N rays (row-major pixels when uv is None) and the rays
+    (o, d, dz) it traced, each [B*N, ...], detached.
+    """
+    cams.validate()
+    t0 = time.perf_counter()
+    device = cams.R.device
+    mdtype = resolve_march_dtype(cfg, device)
+    with torch.no_grad():
+        mfield = field.for_marching(mdtype) if hasattr(field, "for_marching") else field
+        F = _Counter(mfield, cfg.chunk)
+        H, W = cams.size
+        K = cfg.dist_buffer if cfg.gradient == "dist" else 0
+        full = uv is None
+        use_c2f = full and len(cfg.c2f_scales) > 1 and not cfg.naive
+        if full:
+            uv = cams.pixel_grid().reshape(1, -1, 2).expand(cams.B, -1, -1)
+        o, d, dz = (a.detach() for a in cams.rays(uv))
+        N = uv.shape[1]
+        o, d, dz = o.reshape(-1, 3), d.reshape(-1, 3), dz.reshape(-1)
+        if cfg.naive:
+            res = _trace_naive(F, o, d, cfg, K)
+        elif use_c2f:
+            res = _trace_c2f(F, cams, cfg, K, mdtype)
+        else:
+            S = _root_rays(o, d, cfg, K)
+            steps = _march(S, F, cfg, cfg.max_steps, _march_threshold(cfg, mdtype), cfg.dynamic)
+            res = (S, steps)
+        if not cfg.naive:
+            S, steps = res
+            if mdtype != torch.float32:
+                steps += _polish(S, field, F, cfg)
+            _finish_state(S)
+            res = TraceResult(S.t, S.status == HIT, S.t_min, S.abs_min, S.buf_t, S.buf_f, F.n, steps)
+    res.seconds = time.perf_counter() - t0
+    return res, (o, d, dz)
+
+
+def _march_threshold(cfg: TracerConfig, mdtype) -> float:
+    # A bf16 field is only accurate to ~1e-4, so it marches to a looser threshold and
+    # float32 steps finish the job (``_polish``).
+    return cfg.threshold if mdtype == torch.float32 else max(cfg.threshold, cfg.coarse_threshold)
+
+
+def _polish(S: _Rays, field, F: _Counter, cfg: TracerConfig) -> int:
+    """Refine a low-precision march's hits with float32 plain steps to cfg.threshold."""
+    hits = (S.status == HIT) | ((S.status == ACTIVE) & S.bracket)
+    idx = hits.nonzero()[:, 0]
+    if idx.numel() == 0 or cfg.finish_steps <= 0:
+        return 0
+    sub = S.take(idx)
+    sub.status[:] = ACTIVE
+    sub.pending[:] = False
+    F32 = _Counter(field.for_marching(torch.float32) if hasattr(field, "for_marching") else field, cfg.chunk)
+    plain = replace(cfg, aggressive=1.0)
+    steps = _march(sub, F32, plain, cfg.finish_steps, cfg.threshold, True)
+    F.n += F32.n
+    # Rays the finish could not converge keep the bf16 answer unless they bracketed a root.
+    for k in ("t", "t_min", "abs_min", "buf_t", "buf_f", "bracket"):
+        v = getattr(sub, k)
+        if v is not None:
+            getattr(S, k)[idx] = v
+    S.status[idx] = torch.where(sub.status == MISS, torch.full_like(sub.status, MISS), torch.full_like(sub.status, HIT))
+    return steps
+
+
+def _root_rays(o, d, cfg: TracerConfig, K: int) -> _Rays:
+    t_near, t_far, ok = ray_sphere(o, d, cfg.bound_radius, cfg.bound_center)
+    inside = ok & (t_near < 0)
+    t_start = torch.where(ok, t_near.clamp_min(0), torch.zeros_like(t_near))
+    S = _Rays(o, d, t_start, torch.where(ok, t_far, torch.zeros_like(t_far)), ok & ~inside, K)
+    S.status[~ok] = MISS
+    S.t_min = torch.where(ok, t_start, (-(o * d).sum(-1)).clamp_min(0))
+    return S
+
+
+def _trace_c2f(F: _Counter, cams, cfg: TracerConfig, K: int, mdtype):
+    """Coarse-to-fine: march blocks of ``scale`` pixels, then split each ray into its children."""
+    H, W = cams.size
+    scales = list(cfg.c2f_scales)
+    if scales[-1] != 1 or any(a % b for a, b in zip(scales, scales[1:])):
+        raise ValueError(f"c2f_scales must end at 1 and each divide the previous: {scales}")
+    budget = list(cfg.c2f_steps) + [cfg.max_steps - sum(cfg.c2f_steps)]
+    thr = _march_threshold(cfg, mdtype)
+    B = cams.B
+    s = scales[0]
+    Hs, Ws = -(-H // s), -(-W // s)
+    ij = torch.stack(torch.meshgrid(torch.arange(Hs), torch.arange(Ws), indexing="ij"), -1).reshape(-1, 2).to(cams.R.device)
+    b_idx = torch.arange(B, device=ij.device).repeat_interleave(ij.shape[0])
+    ij = ij.repeat(B, 1)
+
+    def rays_for(b_idx, ij, scale):
+        uv = _block_centres(ij, scale, H, W).to(cams.K.dtype)
+        out_o, out_d = torch.empty(uv.shape[0], 3, dtype=uv.dtype, device=uv.device), torch.empty(uv.shape[0], 3, dtype=uv.dtype, device=uv.device)
+        for b in range(B):
+            m = b_idx == b
+            if m.any():
+                ob, db, _ = cams[b].rays(uv[m][None])
+                out_o[m], out_d[m] = ob[0].detach(), db[0].detach()
+        return out_o, out_d
+
+    def lateral(b_idx, scale, nxt):
+        # Angular distance between a ray and its children one scale finer: the block centres
+        # are (scale - nxt) / 2 pixels apart along each axis.
+        px = (scale - nxt) / 2 * math.sqrt(2)
+        f = torch.minimum(cams.K[b_idx, 0].abs(), cams.K[b_idx, 1].abs()).detach().to(o.dtype)
+        return (px / f) * 1.01
+
+    o, d = rays_for(b_idx, ij, s)
+    S = _root_rays(o, d, cfg, K)
+    S.lat = lateral(b_idx, s, scales[1])
+    steps = 0
+    for level, scale in enumerate(scales):
+        steps += _march(S, F, cfg, budget[level], thr, cfg.dynamic)
+        if level == len(scales) - 1:
+            break
+        nxt = scales[level + 1]
+        Hn, Wn = -(-H // nxt), -(-W // nxt)
+        parent, ij = _grid_children(ij, Hn, Wn, scale // nxt)
+        b_idx = b_idx[parent]
+        o, d = rays_for(b_idx, ij, nxt)
+        t0n, t1n, okn = ray_sphere(o, d, cfg.bound_radius, cfg.bound_center)
+        entry = torch.where(okn, t0n.clamp_min(0), torch.zeros_like(t0n))
+        t_cs = S.t_cs[parent]
+        # Children resume where their parent proved them free; where it proved nothing (it
+        # never entered the sphere, or stalled before the child's entry) they start afresh.
+        root = S.first[parent] | (t_cs <= entry)
+        t_start = torch.where(root, entry, t_cs)
+        C = _Rays(o, d, t_start, torch.where(okn, t1n, torch.zeros_like(t1n)), okn & (t0n > 0), K)
+        C.t_entry = entry
+        C.first = root
+        C.s0 = torch.where(root, torch.ones_like(t_start), S.s0[parent])
+        C.status[~okn | (t_start >= C.t_far)] = MISS
+        # The parent's smallest-|f| point stands in for the child's until the child sees a
+        # smaller one: the stretch the parent cleared may hold the child's closest approach.
+        C.t_min = torch.where(okn & ~root, S.t_min[parent], torch.where(okn, t_start, (-(o * d).sum(-1)).clamp_min(0)))
+        C.abs_min = torch.where(okn & ~root, S.abs_min[parent], C.abs_min)
+        if level + 2 < len(scales):
+            C.lat = lateral(b_idx, nxt, scales[level + 2])
+        S = C
+    # Reorder to row-major full-resolution pixels, view by view.
+    order = (b_idx * H + ij[:, 0]) * W + ij[:, 1]
+    inv = torch.empty_like(order)
+    inv[order] = torch.arange(order.numel(), device=order.device)
+    return S.take(inv), steps
+
+
+def _trace_naive(F: _Counter, o, d, cfg: TracerConfig, K: int) -> TraceResult:
+    """Scalar per-ray sphere tracing: the same rules as ``_step``, written plainly.
+
+    It is the reference the batched schedules are tested against, and the table's first row.
+    """
+    N = o.shape[0]
+    t_near, t_far, ok = ray_sphere(o, d, cfg.bound_radius, cfg.bound_center)
+    T = torch.zeros(N, dtype=o.dtype)
+    hit = torch.zeros(N, dtype=torch.bool)
+    T_min = (-(o * d).sum(-1)).clamp_min(0)
+    A_min = torch.full((N,), math.inf, dtype=o.dtype)
+    buf = torch.zeros(N, K, dtype=o.dtype) if K else None
+    buf_f = torch.full((N, K), math.inf, dtype=o.dtype) if K else None
+    alpha, thr = cfg.aggressive, cfg.threshold
+    for r in range(N):
+        if not bool(ok[r]):
+            continue
+        o_r, d_r, tf = o[r : r + 1], d[r : r + 1], float(t_far[r])
+        clip = float(t_near[r]) > 0
+        t = max(float(t_near[r]), 0.0)
+        T_min[r] = t
+        s0, lo, hi, last, pending, safe = None, None, None, 0, False, 0.0
+        samples = []
+        for _ in range(cfg.max_steps):
+            f = float(F(o_r + t * d_r)[0])
+            samples.append((abs(f), t))
+            if abs(f) < A_min[r]:
+                A_min[r], T_min[r] = abs(f), t
+            if s0 is None:
+                if clip and f < 0:
+                    hit[r], T[r] = True, t
+                    break
+                s0 = -1.0 if f < 0 else 1.0
+            sf = s0 * f
+            unsafe = pending and hi is None and sf < (alpha - 1) * safe
+            if abs(f) < thr and not unsafe:
+                hit[r], T[r] = True, t
+                break
+            if sf < 0:
+                if lo is None and hi is None:
+                    t = max(t + sf, 0.0)
+                    continue
+                if last == 1:
+                    lo = (lo[0], lo[1] * 0.5)
+                hi, last = (t, sf), 1
+            elif hi is not None:
+                if last == -1:
+                    hi = (hi[0], hi[1] * 0.5)
+                lo, last = (t, sf), -1
+            elif unsafe:
+                t, pending = lo[0] + safe, False
+                continue
+            else:
+                step = min(sf, cfg.clamp)
+                lo = (t, sf)
+                if t + step > tf:
+                    break
+                t, pending, safe = min(t + alpha * step, tf), alpha > 1, step
+                continue
+            t = lo[0] + lo[1] * (hi[0] - lo[0]) / (lo[1] - hi[1])
+            if hi[0] - lo[0] < 1e-7:
+                hit[r], T[r] = True, t
+                break
+        else:
+            if hi is not None:
+                hit[r], T[r] = True, t
+        if K:
+            best = sorted(samples)[:K]
+            for k, (fs, ts) in enumerate(best):
+                buf[r, k], buf_f[r, k] = ts, fs
+    return TraceResult(T, hit, T_min, A_min, buf, buf_f, F.n, cfg.max_steps)
