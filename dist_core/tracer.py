@@ -26,6 +26,8 @@ from dataclasses import asdict, dataclass, field, replace
 
 import torch
 
+from .analytic import ray_sphere
+
 ACTIVE, HIT, MISS = 0, 1, 2
 
 
@@ -93,20 +95,6 @@ class TraceResult:
     buf_f: torch.Tensor | None  # [N, K] their |f|; inf marks unused slots
     queries: int
     steps: int
-
-
-def ray_sphere(o: torch.Tensor, d: torch.Tensor, radius: float, center=(0.0, 0.0, 0.0)):
-    """Entry/exit distances of unit rays o, d [N, 3] with a sphere; misses get inf."""
-    c = torch.as_tensor(center, dtype=o.dtype, device=o.device)
-    oc = o - c
-    b = (oc * d).sum(-1)
-    disc = b * b - ((oc * oc).sum(-1) - radius * radius)
-    ok = disc > 0
-    s = torch.where(ok, disc, torch.zeros_like(disc)).sqrt()
-    inf = torch.full_like(b, math.inf)
-    t0 = torch.where(ok, -b - s, inf)
-    t1 = torch.where(ok, -b + s, inf)
-    return t0, t1, ok & (t1 > 0)
 
 
 class _Counter:
