@@ -71,7 +71,7 @@ def render(field, cams: Camera, cfg: TracerConfig | None = None, uv: torch.Tenso
     cfg = cfg or TracerConfig.preset("dist")
     if cfg.gradient not in ("dist", "implicit"):
         raise ValueError(f"gradient must be 'dist' or 'implicit', got {cfg.gradient!r}")
-    res, _ = trace(field, cams, cfg, uv)
+    res = trace(field, cams, cfg, uv)
     queries = res.queries
     H, W = cams.size
     shape = (cams.B, H, W) if uv is None else (cams.B, uv.shape[1])

@@ -21,7 +21,6 @@ coarse-to-fine marches at image scales (e.g. 4, 2, 1) and splits each ray into i
 from __future__ import annotations
 
 import math
-import time
 from dataclasses import asdict, dataclass, field, replace
 
 import torch
@@ -334,44 +333,32 @@ def _block_centres(ij: torch.Tensor, scale: int, H: int, W: int) -> torch.Tensor
     return torch.stack([(j0 + j1) / 2.0, (i0 + i1) / 2.0], -1)
 
 
-def trace(field, cams, cfg: TracerConfig, uv: torch.Tensor | None = None) -> tuple[TraceResult, tuple]:
-    """March rays of ``cams`` (all pixels, or pixel coordinates ``uv`` [B, N, 2]) without grad.
+def trace(field, cams, cfg: TracerConfig, uv: torch.Tensor | None = None) -> TraceResult:
+    """March the rays of ``cams`` (every pixel, or pixel coordinates ``uv`` [B, N, 2]) without grad.
 
-    Returns the TraceResult for the B*N rays (row-major pixels when uv is None) and the rays
-    (o, d, dz) it traced, each [B*N, ...], detached.
+    Returns a TraceResult over the B*N rays, row-major pixels view by view.
     """
     cams.validate()
-    t0 = time.perf_counter()
-    device = cams.R.device
-    mdtype = resolve_march_dtype(cfg, device)
+    mdtype = resolve_march_dtype(cfg, cams.R.device)
     with torch.no_grad():
         mfield = field.for_marching(mdtype) if hasattr(field, "for_marching") else field
         F = _Counter(mfield, cfg.chunk)
-        H, W = cams.size
         K = cfg.dist_buffer if cfg.gradient == "dist" else 0
-        full = uv is None
-        use_c2f = full and len(cfg.c2f_scales) > 1 and not cfg.naive
-        if full:
-            uv = cams.pixel_grid().reshape(1, -1, 2).expand(cams.B, -1, -1)
-        o, d, dz = (a.detach() for a in cams.rays(uv))
-        N = uv.shape[1]
-        o, d, dz = o.reshape(-1, 3), d.reshape(-1, 3), dz.reshape(-1)
-        if cfg.naive:
-            res = _trace_naive(F, o, d, cfg, K)
-        elif use_c2f:
-            res = _trace_c2f(F, cams, cfg, K, mdtype)
+        if uv is None and len(cfg.c2f_scales) > 1 and not cfg.naive:
+            S, steps = _trace_c2f(F, cams, cfg, K, mdtype)
         else:
+            if uv is None:
+                uv = cams.pixel_grid().reshape(1, -1, 2).expand(cams.B, -1, -1)
+            o, d, _ = (a.detach() for a in cams.rays(uv))
+            o, d = o.reshape(-1, 3), d.reshape(-1, 3)
+            if cfg.naive:
+                return _trace_naive(F, o, d, cfg, K)
             S = _root_rays(o, d, cfg, K)
             steps = _march(S, F, cfg, cfg.max_steps, _march_threshold(cfg, mdtype), cfg.dynamic)
-            res = (S, steps)
-        if not cfg.naive:
-            S, steps = res
-            if mdtype != torch.float32:
-                steps += _polish(S, field, F, cfg)
-            _finish_state(S)
-            res = TraceResult(S.t, S.status == HIT, S.t_min, S.abs_min, S.buf_t, S.buf_f, F.n, steps)
-    res.seconds = time.perf_counter() - t0
-    return res, (o, d, dz)
+        if mdtype != torch.float32:
+            steps += _polish(S, field, F, cfg)
+        _finish_state(S)
+        return TraceResult(S.t, S.status == HIT, S.t_min, S.abs_min, S.buf_t, S.buf_f, F.n, steps)
 
 
 def _march_threshold(cfg: TracerConfig, mdtype) -> float:
