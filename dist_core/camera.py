@@ -39,10 +39,13 @@ def so3_exp(w: torch.Tensor) -> torch.Tensor:
 
 def so3_log(R: torch.Tensor) -> torch.Tensor:
     """Rotation [..., 3, 3] -> axis-angle [..., 3] (inverse of so3_exp away from angle pi)."""
-    cos = ((R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2).clamp(-1 + 1e-7, 1 - 1e-7)
-    a = torch.acos(cos)
     v = torch.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
-    s = torch.where(a < 1e-4, 0.5 + a * a / 12, a / (2 * torch.sin(a)))
+    # atan2(sin, cos) stays exact at tiny angles, where acos of a clamped cosine does not.
+    sin2 = (v * v).sum(-1)
+    sin = 0.5 * torch.where(sin2 > 0, sin2, torch.ones_like(sin2)).sqrt() * (sin2 > 0)
+    a = torch.atan2(sin, (R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2)
+    small = a < 1e-4
+    s = torch.where(small, 0.5 + a * a / 12, a / (2 * torch.where(small, torch.ones_like(sin), sin)))
     return v * s[..., None]
 
 
@@ -166,8 +169,9 @@ class Camera:
         if bad.any():
             i = int(bad.nonzero()[0])
             raise ValueError(f"camera: degenerate intrinsics in view {i}: K = {self.K[i].tolist()} (fx, fy must be non-zero)")
-        if not (torch.isfinite(self.R).all() and torch.isfinite(self.t).all()):
-            raise ValueError("camera: pose contains NaN or inf")
+        bad = ~(torch.isfinite(self.R).flatten(1).all(-1) & torch.isfinite(self.t).all(-1))
+        if bad.any():
+            raise ValueError(f"camera: pose contains NaN or inf in view {int(bad.nonzero()[0])}")
 
     # ---- image-size changes ---------------------------------------------------------------
     def resize(self, size: tuple[int, int]) -> "Camera":

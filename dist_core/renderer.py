@@ -119,6 +119,11 @@ def render(field, cams: Camera, cfg: TracerConfig | None = None, uv: torch.Tenso
                 queries += n
             else:
                 th = t_ref
+            if want_grad and normals:
+                # The normal must follow the surface point as it moves with the parameters
+                # (the Hessian term): take grad f again at the differentiable point.
+                _, g = _surface_eval(field, oh, dh, th, True)
+                queries += h.numel()
             t = t.index_put((h,), th)
             nrm = nrm.index_put((h,), safe_normalize(g))
             min_sdf = min_sdf.index_put((h,), f0)

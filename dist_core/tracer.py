@@ -43,8 +43,8 @@ class TracerConfig:
     c2f_scales: tuple[int, ...] = ()  # e.g. (4, 2, 1): coarse-to-fine image scales
     c2f_steps: tuple[int, ...] = ()  # steps at every scale but the last, e.g. (3, 3)
     march_dtype: str = "float32"  # "float32", "bfloat16" or "auto" (bf16 where fast)
-    coarse_threshold: float = 5e-4  # convergence threshold of a bf16 march
-    finish_steps: int = 6  # float32 steps refining a bf16 march's hits
+    coarse_threshold: float = 1e-3  # a bf16 march hands rays to float32 this close to a surface
+    finish_steps: int = 25  # float32 steps after a bf16 march
     gradient: str = "dist"  # "dist" (DIST's practical gradient) or "implicit" (exact)
     dist_buffer: int = 5  # samples with smallest |f| re-queried by the dist gradient
     dist_ratio: float = 1.5  # DIST's factor on the re-queried residuals
@@ -368,24 +368,28 @@ def _march_threshold(cfg: TracerConfig, mdtype) -> float:
 
 
 def _polish(S: _Rays, field, F: _Counter, cfg: TracerConfig) -> int:
-    """Refine a low-precision march's hits with float32 plain steps to cfg.threshold."""
+    """Finish a low-precision march in float32.
+
+    The bf16 march only brings rays to within ``coarse_threshold`` of a surface; the float32
+    field then marches those rays on, with the full rules, to ``cfg.threshold``. Rays it
+    cannot converge (bf16 near misses) end as misses. A looser hand-over (2e-2) lost 3% of
+    the silhouette on the fitted chair decoder at 128 px: grazing rays then need more float32
+    steps than the finish allows.
+    """
     hits = (S.status == HIT) | ((S.status == ACTIVE) & S.bracket)
     idx = hits.nonzero()[:, 0]
     if idx.numel() == 0 or cfg.finish_steps <= 0:
         return 0
     sub = S.take(idx)
     sub.status[:] = ACTIVE
-    sub.pending[:] = False
+    sub.lat = None
     F32 = _Counter(field.for_marching(torch.float32) if hasattr(field, "for_marching") else field, cfg.chunk)
-    plain = replace(cfg, aggressive=1.0)
-    steps = _march(sub, F32, plain, cfg.finish_steps, cfg.threshold, True)
+    steps = _march(sub, F32, cfg, cfg.finish_steps, cfg.threshold, True)
     F.n += F32.n
-    # Rays the finish could not converge keep the bf16 answer unless they bracketed a root.
-    for k in ("t", "t_min", "abs_min", "buf_t", "buf_f", "bracket"):
+    for k in _Rays.FIELDS:
         v = getattr(sub, k)
-        if v is not None:
+        if v is not None and k not in ("o", "d", "lat"):
             getattr(S, k)[idx] = v
-    S.status[idx] = torch.where(sub.status == MISS, torch.full_like(sub.status, MISS), torch.full_like(sub.status, HIT))
     return steps
 
 

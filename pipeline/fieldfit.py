@@ -18,7 +18,7 @@ import dist_core as dc
 class FitConfig:
     iters: int = 600
     batch: int = 8192
-    lr: float = 1e-3
+    lr: float = 2e-3
     clamp: float = 0.1  # DeepSDF's clamping distance
     near_std: tuple[float, float] = (0.0707, 0.0224)  # sqrt of DeepSDF's 0.005 and 0.0005
     uniform_frac: float = 0.2
@@ -75,7 +75,7 @@ def fit(field, spec: dc.DecoderSpec, cfg: FitConfig, progress=None) -> tuple[dc.
         if progress:
             progress(it, loss.item())
     dec.eval()
-    return dec, code, {"seconds": time.perf_counter() - t0, "final_loss": float(loss), "bf16": use_bf16}
+    return dec, code, {"seconds": time.perf_counter() - t0, "final_loss": loss.item(), "bf16": use_bf16}
 
 
 def cached_fit(field, spec: dc.DecoderSpec, cfg: FitConfig, cache: Path, progress=None):
