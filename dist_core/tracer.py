@@ -72,9 +72,11 @@ _PRESETS: dict[str, TracerConfig] = {
     "aggressive": TracerConfig(dynamic=True, aggressive=1.5, **_PAPER),
     "dist": TracerConfig(dynamic=True, aggressive=1.5, c2f_scales=(4, 2, 1), c2f_steps=(3, 3), **_PAPER),
     "dist100": TracerConfig(dynamic=True, aggressive=1.5, c2f_scales=(4, 2, 1), c2f_steps=(3, 3), **{**_PAPER, "max_steps": 100}),
-    # Ours: bf16 march (where the CPU has it) with a float32 finish, coarse-to-fine from 8x.
+    # Ours: coarse-to-fine from 16x (most rays' far steps are shared by 256 pixels), bf16
+    # march where the CPU has it, float32 finish; chosen on the fitted chair decoder at 128 and
+    # 256 px against (8, 4, 2, 1) and (32, ..., 1) schedules (README, "fast preset").
     "fast": TracerConfig(
-        dynamic=True, aggressive=1.5, c2f_scales=(8, 4, 2, 1), c2f_steps=(3, 2, 2),
+        dynamic=True, aggressive=1.5, c2f_scales=(16, 8, 4, 2, 1), c2f_steps=(4, 3, 3, 2),
         march_dtype="auto", **_PAPER,
     ),
     # Converged reference for accuracy measurements: plain steps, tight threshold.
