@@ -40,6 +40,7 @@ class TracerConfig:
     dynamic: bool = True  # converged and escaped rays leave the batch
     aggressive: float = 1.0  # step ratio alpha; 1 = plain sphere tracing
     clamp: float = math.inf  # largest |f| used for a step (DeepSDF's clamp: 0.1)
+    min_thickness: float = 1e-3  # thinnest part an aggressive step is guaranteed not to skip
     c2f_scales: tuple[int, ...] = ()  # e.g. (4, 2, 1): coarse-to-fine image scales
     c2f_steps: tuple[int, ...] = ()  # steps at every scale but the last, e.g. (3, 3)
     march_dtype: str = "float32"  # "float32", "bfloat16" or "auto" (bf16 where fast)
@@ -231,9 +232,11 @@ def _step(S: _Rays, idx: torch.Tensor, f: torch.Tensor, cfg: TracerConfig, thres
     alpha = cfg.aggressive
     # Guard of aggressive marching: the new point's ball must cover the unchecked stretch.
     # A point that fails it is not trusted even when |f| is small (it may lie behind a thin
-    # part, or inside it near the far face).
+    # part, or inside it near the far face) unless the unchecked gap is thinner than
+    # ``min_thickness`` (rejecting every such point cost 4% more queries on a sphere).
     unsafe = pending & ~bracket & (sf < (alpha - 1) * safe)
-    conv = ((af < threshold) & ~unsafe) | clip_hit
+    gap_open = unsafe & ((alpha - 1) * safe - af >= cfg.min_thickness)
+    conv = ((af < threshold) & ~gap_open) | clip_hit
     crossed = ~conv & (sf < 0)
     same = ~conv & ~crossed
     reject = same & unsafe
@@ -511,7 +514,7 @@ def _trace_naive(F: _Counter, o, d, cfg: TracerConfig, K: int) -> TraceResult:
                 s0 = -1.0 if f < 0 else 1.0
             sf = s0 * f
             unsafe = pending and hi is None and sf < (alpha - 1) * safe
-            if abs(f) < thr and not unsafe:
+            if abs(f) < thr and not (unsafe and (alpha - 1) * safe - abs(f) >= cfg.min_thickness):
                 hit[r], T[r] = True, t
                 break
             if sf < 0:

@@ -93,7 +93,7 @@ def measure(field, size: int, repeats: int, console) -> list[dict]:
     refs = {}
     rows = []
     for name, preset, over in ROWS:
-        s = NAIVE_SIZE if name == "naive" else size
+        s = min(NAIVE_SIZE, size) if name == "naive" else size
         cams = scene_camera(s)
         if s not in refs:
             refs[s] = _render(field, cams, dc.TracerConfig.preset("reference"))

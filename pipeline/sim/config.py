@@ -101,6 +101,9 @@ def typed(schema, cfg, where: str):
 
 
 def sim_config(cfg: DictConfig | dict) -> SimConfig:
+    cfg = OmegaConf.create(cfg)
+    if "out" not in cfg or OmegaConf.is_missing(cfg, "out"):
+        raise SimConfigError("out=<dir> is required: the VIDEO_DIR to write")
     sim = typed(SimConfig, cfg, "config")
     if sim.scene.cameras not in CAMERA_MODES:
         raise SimConfigError(f"scene.cameras must be one of {CAMERA_MODES}, got {sim.scene.cameras!r}")

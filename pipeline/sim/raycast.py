@@ -1,7 +1,8 @@
 """The shape placed in the world, and exact ray casts of it with Open3D's RaycastingScene.
 
 Throughput (Open3D 0.20, 2 CPU cores, 320x240 rays through dist_core's Camera.rays, a
-~50k-face mesh): about 45 views/s including ray generation; ``meta.json`` records the
+47k-face mesh, other jobs sharing the cores): about 85 views/s including ray generation and
+per-pixel bookkeeping (the bare ``cast_rays`` is ~5 ms of each 12 ms); ``meta.json`` records the
 rate of every run under ``timings.raycast_fps``.
 """
 from __future__ import annotations

@@ -9,6 +9,8 @@ from pathlib import Path
 from time import perf_counter
 from typing import Iterable, Protocol
 
+from omegaconf import OmegaConf
+
 from . import trajectories
 from .config import SimConfig, sim_config
 from .effects import REGISTRY, effect_rng, plan
@@ -104,6 +106,8 @@ def run(cfg, reporter: Reporter = Silent()) -> dict:
         if "depth" in counts else None,
         "effects": ran,
         "timings": timings,
+        "config": {"shape": OmegaConf.to_container(OmegaConf.structured(sim.shape)),
+                   "scene": OmegaConf.to_container(OmegaConf.structured(scene))},
     }
     write_json(out / "meta.json", meta)
     return meta

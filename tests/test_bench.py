@@ -1,0 +1,26 @@
+"""dist-bench renderer end to end on a tiny prior: the contract columns and rows, and sane values."""
+import csv
+
+from pipeline import bench
+from test_renderer import _fitted_small_decoder
+
+
+def test_renderer_bench_writes_the_table(tmp_path):
+    dec, code = _fitted_small_decoder()
+    dec.save(tmp_path / "prior", codes=code[None])
+    out = tmp_path / "out"
+    assert bench.main(["renderer", "--prior", str(tmp_path / "prior"), "--size", "24", "--repeats", "1",
+                       "--out", str(out), "--threads", "1"]) == 0
+    rows = list(csv.DictReader(open(out / "renderer.csv")))
+    assert list(rows[0].keys()) == bench.COLUMNS
+    assert [r["row"] for r in rows] == ["naive", "parallel", "dynamic", "aggressive", "c2f50", "c2f100", "fast"]
+    q = {r["row"]: int(r["queries"]) for r in rows}
+    assert q["parallel"] > q["dynamic"] > q["aggressive"] > q["c2f50"]
+    for r in rows:
+        assert float(r["iou"]) > 0.9 and float(r["depth_err_p99"]) < 1e-2
+        assert abs(float(r["queries_per_pixel"]) - int(r["queries"]) / int(r["size"]) ** 2) < 1e-2
+    assert (out / "renderer.md").exists() and (out / "renderer.png").stat().st_size > 1000
+
+
+def test_bench_rejects_a_folder_that_is_not_a_prior(tmp_path):
+    assert bench.main(["renderer", "--prior", str(tmp_path), "--out", str(tmp_path / "o")]) == 2
