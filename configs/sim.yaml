@@ -23,5 +23,5 @@ hydra:
   job:
     chdir: false
   run:
-    dir: ${out}        # the resolved config lands in <out>/.hydra/
-  output_subdir: .hydra
+    dir: ${oc.select:out,.}  # only created; nothing of Hydra's is written (meta.json has the config)
+  output_subdir: null

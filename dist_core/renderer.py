@@ -91,39 +91,8 @@ def render(field, cams: Camera, cfg: TracerConfig | None = None, uv: torch.Tenso
 
     with torch.enable_grad():
         if h.numel() and (normals or want_grad or silhouette):
-            oh, dh = o[h], d[h]
-            th0 = t0[h]
-            f0, g = _surface_eval(field, oh, dh, th0, want_grad)
-            queries += h.numel()
-            gv = (g.detach() * dh.detach()).sum(-1)
-            # Only converged hits are refined: a clipped hit (inside the object at the bounding
-            # sphere) has |f| far above any threshold and no nearby surface to step to.
-            near = f0.detach().abs() <= cfg.refine_max
-            graze = (near & (gv.abs() < cfg.refine_guard)).nonzero()[:, 0] if cfg.refine else gv[:0].long()
-            if graze.numel():
-                # Grazing hits (silhouettes, edges) stop up to threshold / |grad f . v| short of
-                # the surface: a few validated Newton steps, then the differentiable value again.
-                tg, n = _refine_grazing(field, oh[graze].detach(), dh[graze].detach(), th0[graze], f0[graze].detach(), gv[graze])
-                queries += n + graze.numel()
-                th0 = th0.index_put((graze,), tg)
-                fg, gg = _surface_eval(field, oh[graze], dh[graze], tg, want_grad)
-                f0, g = f0.index_put((graze,), fg), g.index_put((graze,), gg)
-                gv = gv.index_put((graze,), (gg.detach() * dh[graze].detach()).sum(-1))
-            # One Newton step along the ray from the gradient already needed for normals: the
-            # march stops at |f| < threshold, which at oblique incidence leaves threshold / cos.
-            t_ref = th0 - torch.where(near, f0.detach(), torch.zeros_like(f0)) / _guard(gv, cfg.refine_guard) if cfg.refine else th0
-            if want_grad and cfg.gradient == "implicit":
-                th = t_ref - (f0 - f0.detach()) / _guard(gv, cfg.grad_guard)
-            elif want_grad:
-                th, n = _dist_depth(field, oh, dh, t_ref, res, h, cfg, dtype)
-                queries += n
-            else:
-                th = t_ref
-            if want_grad and normals:
-                # The normal must follow the surface point as it moves with the parameters
-                # (the Hessian term): take grad f again at the differentiable point.
-                _, g = _surface_eval(field, oh, dh, th, True)
-                queries += h.numel()
+            th, g, f0, n = _hit_step(field, o[h], d[h], t0[h], res, h, cfg, want_grad, normals)
+            queries += n
             t = t.index_put((h,), th)
             nrm = nrm.index_put((h,), safe_normalize(g))
             min_sdf = min_sdf.index_put((h,), f0)
@@ -157,6 +126,43 @@ def render(field, cams: Camera, cfg: TracerConfig | None = None, uv: torch.Tenso
     return out
 
 
+def _hit_step(field, oh, dh, th0, res, h, cfg: TracerConfig, want_grad: bool, normals: bool):
+    """The differentiable step at the hits: distance [M], grad f [M, 3], f [M], queries."""
+    f0, g = _surface_eval(field, oh, dh, th0, want_grad)
+    queries = h.numel()
+    gv = (g.detach() * dh.detach()).sum(-1)
+    # Only converged hits are refined: a clipped hit (inside the object at the bounding
+    # sphere) has |f| far above any threshold and no nearby surface to step to.
+    near = f0.detach().abs() <= cfg.refine_max
+    graze = (near & (gv.abs() < cfg.refine_guard)).nonzero()[:, 0] if cfg.refine else gv[:0].long()
+    if graze.numel():
+        # Grazing hits (silhouettes, edges) stop up to threshold / |grad f . v| short of the
+        # surface: a few validated Newton steps, then the differentiable value again there.
+        og, dg = oh[graze], dh[graze]
+        tg, n = _refine_grazing(field, og.detach(), dg.detach(), th0[graze], f0[graze].detach(), gv[graze])
+        fg, gg = _surface_eval(field, og, dg, tg, want_grad)
+        queries += n + graze.numel()
+        th0 = th0.index_put((graze,), tg)
+        f0, g = f0.index_put((graze,), fg), g.index_put((graze,), gg)
+        gv = gv.index_put((graze,), (gg.detach() * dg.detach()).sum(-1))
+    t = th0
+    if cfg.refine:
+        # One Newton step along the ray from the gradient already needed for normals: the march
+        # stops at |f| < threshold, which at oblique incidence leaves threshold / cos of depth.
+        t = th0 - torch.where(near, f0.detach(), torch.zeros_like(f0)) / _guard(gv, cfg.refine_guard)
+    if want_grad and cfg.gradient == "implicit":
+        t = t - (f0 - f0.detach()) / _guard(gv, cfg.grad_guard)
+    elif want_grad:
+        t, n = _dist_depth(field, oh, dh, t, res, h, cfg)
+        queries += n
+    if want_grad and normals:
+        # The normal must follow the surface point as it moves with the parameters (the
+        # Hessian term): take grad f again at the differentiable point.
+        _, g = _surface_eval(field, oh, dh, t, True)
+        queries += h.numel()
+    return t, g, f0, queries
+
+
 def _surface_eval(field, o, d, t, want_grad: bool):
     """f and grad f at o + t d ([M]); with ``want_grad`` both keep their graphs (normal loss)."""
     x = o + t[:, None] * d
@@ -181,12 +187,12 @@ def _refine_grazing(field, o, d, t, f, gv, iters: int = 3, guard: float = 1e-4, 
     return t, n
 
 
-def _dist_depth(field, oh, dh, t0h, res, h, cfg: TracerConfig, dtype):
+def _dist_depth(field, oh, dh, t0h, res, h, cfg: TracerConfig):
     """DIST's practical depth gradient over the buffer of smallest-|f| samples."""
-    bt = res.buf_t[h].to(dtype)  # [M, K]
+    bt = res.buf_t[h].to(oh.dtype)  # [M, K]
     valid = torch.isfinite(res.buf_f[h])
     xk = oh[:, None, :] + bt[..., None] * dh[:, None, :]
-    fk = field(xk[valid]).to(dtype)
+    fk = field(xk[valid]).to(oh.dtype)
     resid = torch.zeros_like(bt).index_put((valid.nonzero(as_tuple=True)), fk - fk.detach())
     return t0h + cfg.dist_ratio * resid.sum(-1), int(valid.sum())
 

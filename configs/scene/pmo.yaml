@@ -12,6 +12,6 @@ trajectory:
 light: {direction: [0.4, 1.0, 0.6], ambient: 0.35, diffuse: 0.65}
 effects: [color, shading, background, mask]
 params:
-  color: {mode: texture, texture: brick, tile: 0.6, tint: [0.95, 0.75, 0.6]}
+  color: {mode: texture, texture: brick, tile: 0.6, tint: [1.35, 1.1, 0.9]}
   shading: {normals: smooth}
   background: {far: panorama, photos: [rocket, coffee, chelsea, astronaut, immunohistochemistry]}

@@ -45,7 +45,7 @@ def _summary(meta: dict, out: str) -> None:
     t = meta["timings"]
     console.print(f"[bold]{meta['scene']}[/]: {meta['frames']} frames {meta['width']}x{meta['height']} "
                   f"-> {escape(out)}  (ray casting {t['raycast_fps']:.0f} views/s; total {t['total']:.1f}s)",
-                  soft_wrap=True)
+                  soft_wrap=True, highlight=False)
     console.print(f"effects: {escape(effects)}", highlight=False, soft_wrap=True)
 
 
@@ -56,7 +56,7 @@ def _app(cfg: DictConfig) -> None:
     try:
         columns = (SpinnerColumn(), TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
                    TimeElapsedColumn())
-        with Progress(*columns, console=console, transient=True) as progress:
+        with Progress(*columns, console=console, transient=True, disable=not console.is_terminal) as progress:
             meta = run(cfg, RichReporter(progress))
     except SimConfigError as e:
         console.print(f"dist-sim: error: {escape(str(e))}", style="red", soft_wrap=True, highlight=False)
