@@ -30,4 +30,4 @@ def test_design_md_public_surface(tmp_path):
     assert verts.shape[1] == 3 and faces.shape[1] == 3
     assert dc.chamfer(verts, verts) == 0.0
     c = dc.chamfer(torch.zeros(1, 3), torch.tensor([[0.01, 0.0, 0.0]]))
-    assert isinstance(c, float) and abs(c - 2e-4) < 1e-12
+    assert isinstance(c, float) and abs(c - 2e-4) < 1e-9  # float32 input
