@@ -26,7 +26,7 @@ CAMERA_MODES = ("given", "intrinsics", "hidden")
 class ShapeConfig:
     mesh: Optional[str] = None  # a mesh file (.obj/.ply/.off/...): wins over the others
     analytic: Optional[str] = None  # a fixed analytic shape (shapes.ANALYTIC), e.g. armchair
-    category: str = "chair"  # procedural category, used when mesh and analytic are null
+    category: str = "chair"  # procedural category; for a mesh file, the category recorded
     seed: int = 0
     resolution: int = 128  # marching-cubes grid of analytic / procedural shapes
 

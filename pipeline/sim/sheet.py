@@ -52,13 +52,14 @@ def _depth_view(path: Path, mask_path: Path) -> np.ndarray:
     return view
 
 
-def row(d: Path, count: int, height: int) -> np.ndarray:
-    """``count`` evenly spaced frames of one VIDEO_DIR, scaled to ``height``, labelled."""
+def row(d: Path, count: int, height: int) -> tuple[str, np.ndarray]:
+    """A label and ``count`` evenly spaced frames of one VIDEO_DIR, scaled to ``height``."""
     import cv2
 
     meta = json.loads((d / "meta.json").read_text())
     n = meta["frames"]
-    picks = sorted({round(i * (n - 1) / max(count - 1, 1)) for i in range(count)})
+    # i * n / count, not the last frame: an orbit's rings then show four different azimuths.
+    picks = sorted({i * n // count for i in range(count)})
     video = d / meta["outputs"]["video"] if "video" in meta["outputs"] else None
     if video is not None:
         tiles = _video_frames(video, picks)
@@ -70,21 +71,22 @@ def row(d: Path, count: int, height: int) -> np.ndarray:
                  for i in picks]
     tiles = [cv2.resize(t, (round(t.shape[1] * height / t.shape[0]), height), interpolation=cv2.INTER_AREA)
              for t in tiles]
-    strip = np.concatenate(tiles, axis=1)
-    band = np.full((24, strip.shape[1], 3), 255, dtype=np.uint8)
     label = f"{meta['scene']}: {n} frames, effects {', '.join(meta['effects'])}"
-    cv2.putText(band, label, (6, 17), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
-    return np.concatenate([band, strip], axis=0)
+    return label, np.concatenate(tiles, axis=1)
 
 
 def contact_sheet(dirs: list[Path], out: Path, count: int = 4, height: int = 180) -> Path:
     import cv2
 
     rows = [row(Path(d), count, height) for d in dirs]
-    width = max(r.shape[1] for r in rows)
-    rows = [np.pad(r, ((0, 4), (0, width - r.shape[1]), (0, 0)), constant_values=255) for r in rows]
+    width = max(strip.shape[1] for _, strip in rows)
+    parts = []
+    for label, strip in rows:
+        band = np.full((24, width, 3), 255, dtype=np.uint8)
+        cv2.putText(band, label, (6, 17), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
+        parts += [band, np.pad(strip, ((0, 4), (0, width - strip.shape[1]), (0, 0)), constant_values=255)]
     Path(out).parent.mkdir(parents=True, exist_ok=True)
-    cv2.imwrite(str(out), np.concatenate(rows, axis=0))
+    cv2.imwrite(str(out), np.concatenate(parts, axis=0))
     return Path(out)
 
 

@@ -50,6 +50,3 @@ class Sequence:
     @property
     def size(self) -> tuple[int, int]:
         return self.cameras.size
-
-    def camera(self, i: int) -> Camera:
-        return self.cameras[i]

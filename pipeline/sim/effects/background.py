@@ -57,7 +57,8 @@ def _plane_hits(cfg: PlaneConfig, origin: np.ndarray, dirs: np.ndarray):
 def _plane_colours(seq, cfg: PlaneConfig, tex: Texture, i: int, t, p, dirs, dz) -> np.ndarray:
     texels_per_unit = tex.shape[1] / cfg.tile
     fx = float(seq.cameras.K[i, 0])
-    foot = t / (fx * dz) / np.sqrt(np.maximum(np.abs(dirs[:, 1]), 0.05)) * texels_per_unit
+    # As for the object (color._footprint): the plane's normal is y.
+    foot = t * dz ** 2 / fx / np.sqrt(np.maximum(np.abs(dirs[:, 1]), 0.05)) * texels_per_unit
     x = (p[:, 0] - cfg.centre[0]) * texels_per_unit + tex.shape[1] / 2
     z = (p[:, 2] - cfg.centre[1]) * texels_per_unit + tex.shape[0] / 2
     colour = tex.sample(x, z, foot) * np.asarray(cfg.tint)

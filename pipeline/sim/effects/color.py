@@ -43,8 +43,9 @@ def _footprint(seq, i: int, frame) -> np.ndarray:
     n = seq.mesh.face_normals[h.face[m]]
     cos = np.abs((n * h.dirs[m]).sum(-1))
     fx = float(seq.cameras.K[i, 0])
-    # Geometric mean of the two axes of the stretched footprint: sharp, yet not aliased.
-    return h.t[m] / (fx * h.dz[m]) / np.sqrt(np.maximum(cos, 0.05))
+    # A pixel spans cos^2 / f radians off-axis; of the two axes of its footprint, stretched
+    # by 1 / cos(incidence) along one, the geometric mean: sharp, yet not aliased.
+    return h.t[m] * h.dz[m] ** 2 / fx / np.sqrt(np.maximum(cos, 0.05))
 
 
 def _triplanar(seq, cfg: ColorConfig) -> Callable:
