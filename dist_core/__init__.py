@@ -16,6 +16,7 @@ _ATTRS = {
     "Sim3": "camera",
     "so3_exp": "camera",
     "so3_log": "camera",
+    "SimilarityField": "camera",
     "TracerConfig": "tracer",
     "trace": "tracer",
     "render": "renderer",

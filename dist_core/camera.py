@@ -12,6 +12,8 @@ from dataclasses import dataclass, replace
 
 import torch
 
+from .field import Field
+
 
 def _skew(w: torch.Tensor) -> torch.Tensor:  # [..., 3] -> [..., 3, 3]
     z = torch.zeros_like(w[..., 0])
@@ -232,3 +234,27 @@ class Camera:
         """
         dR = so3_exp(delta[:, :3])
         return replace(self, R=dR @ self.R, t=(dR @ self.t[..., None])[..., 0] + delta[:, 3:])
+
+
+class SimilarityField(Field):
+    """A canonical field seen in the world through ``x_w = s R x_c + t``.
+
+    f_w(x) = s * f_c(R^T (x - t) / s) stays a distance when f_c is one; gradients reach the
+    similarity's tangent parameters and the canonical field's (the code).
+    """
+
+    def __init__(self, field, sim: Sim3):
+        super().__init__()
+        self.field, self.sim = field, sim
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # world [P, 3] -> [P]
+        return self.sim.scale.to(x) * self.field(self.sim.inverse_apply(x.to(self.sim.trans.dtype)).to(x.dtype))
+
+    def for_marching(self, dtype):
+        inner = self.field.for_marching(dtype) if hasattr(self.field, "for_marching") else self.field
+        frozen = Sim3(*(p.detach() for p in self.sim.parameters()))
+        return SimilarityField(inner, frozen)
+
+    def bound(self, radius: float = 1.0):
+        """The world bounding sphere of the canonical unit sphere: (radius, centre)."""
+        return float(self.sim.scale * radius), tuple(float(v) for v in self.sim.trans.detach())

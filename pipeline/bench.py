@@ -37,6 +37,7 @@ ROWS = [  # (row name in the table, tracer preset, overrides)
 COLUMNS = ["row", "size", "steps", "queries", "queries_per_pixel", "seconds_median",
            "depth_err_mean", "depth_err_p99", "iou"]
 NAIVE_SIZE = 32  # the per-ray Python loop is for tiny images only
+LONG_RENDER = 30.0  # seconds
 CACHE = Path(os.environ.get("DIST_RECON_CACHE", Path.home() / ".cache" / "dist-recon"))
 
 
@@ -105,6 +106,8 @@ def measure(field, size: int, repeats: int, console) -> list[dict]:
             t0 = time.perf_counter()
             out = _render(field, cams, cfg)
             times.append(time.perf_counter() - t0)
+            if times[-1] > LONG_RENDER:
+                break  # a render this long is its own median; repeats would only add minutes
         both = out.hit & ref.hit
         err = (out.depth - ref.depth).abs()[both]
         union = (out.hit | ref.hit).sum().item()
@@ -197,7 +200,8 @@ def main(argv=None) -> int:
     r.add_argument("--size", type=int, help="one image size (default: 512 and 128)")
     r.add_argument("--out", default="bench_out", help="output folder (default: bench_out)")
     r.add_argument("--repeats", type=int, default=3, help="timed renders per row (median reported)")
-    r.add_argument("--threads", type=int, help="torch CPU threads (default: all cores)")
+    r.add_argument("--threads", type=int, help="torch CPU threads (default: all cores; on a busy machine use 1: "
+                                               "spinning intra-op threads slow down many times under contention)")
     args = p.parse_args(argv)
     return renderer_main(args)
 

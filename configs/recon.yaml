@@ -1,0 +1,62 @@
+# dist-recon VIDEO_DIR [overrides]: see `dist-recon --help`.
+defaults:
+  - prior: chair      # configs/prior/<name>.yaml; the shipped weights are models/<prior.name>
+  - _self_
+
+input: ???            # the VIDEO_DIR (given positionally)
+workdir: ${hydra:runtime.output_dir}   # outputs/<input folder name> by default
+prior_dir: null       # a prior folder in DeepSDF's layout; overrides prior=<name>
+seed: 0
+force: []             # stages to rerun even when done, e.g. force=[optimize,export]
+only: null            # run this one stage (its inputs must exist), e.g. only=export
+
+ingest:
+  stride: 1
+  max_frames: 40      # thinned evenly to at most this many
+  max_side: 320       # longer image side after resizing
+  blur_reject: true
+  blur_ratio: 0.3     # drop frames whose sharpness is below this fraction of the median
+poses:
+  min_frames: 5
+  exhaustive_max: 40  # exhaustive matching up to this many frames, sequential above
+  overlap: 10         # sequential matching window
+  focal_prior: 1.2    # focal = this * longer side when no intrinsics are given
+observe:
+  depth_keep: dense   # dense | "<p>%" | <points per frame>
+align:
+  headings: 8
+  views: 6
+  image_side: 64
+  hull_resolution: 64
+  renderer: fast
+optim:
+  iters: 150
+  views_per_step: 4
+  image_side: 96
+  lr_code: 0.01
+  lr_sim: 0.003
+  w_sil: 1.0
+  w_depth: 1.0
+  w_code: 0.01
+  renderer: fast
+  gradient: implicit
+  restarts: 0
+  restart_iters: 10
+  restart_sigma: 0.05
+  ckpt_every: 10
+  preview_every: 50
+export:
+  resolution: 128
+  overlays: 6
+evaluate:
+  n_points: 30000
+
+hydra:
+  job:
+    chdir: false
+  run:
+    dir: outputs/${basename:${input}}
+  sweep:
+    dir: outputs/${basename:${input}}-multirun
+    subdir: ${hydra.job.override_dirname}
+  output_subdir: .hydra

@@ -1,0 +1,152 @@
+"""Stage ``align``: the initial canonical-to-world similarity, without ground truth.
+
+- centre and size from the masks' visual hull (voxels inside the mask of nearly every view
+  that sees them), scaled so the canonical unit sphere holds the hull with DeepSDF's 1.03;
+- up from the camera trajectory: the normal of the plane the camera centres lie near (people
+  film around an object), signed by the cameras' own up; the mean camera up when the
+  trajectory is too straight for a plane;
+- heading: ``cfg.align.headings`` rotations about up, each scored by the silhouette IoU of
+  the prior's mean shape (code 0) against the masks; the best is kept.
+Writes ``init.json`` with the similarity, the code and every hypothesis' score.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import dist_core as dc
+
+from .observe import load as load_observations
+from .poses import load_cameras
+from .prior import load_prior, prior_ref
+from .stage import InputError, is_done, mark_done, settings_hash, write_json
+
+
+def _least_squares_point(o: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """The point nearest to all lines o + s d [N, 3] (mask-centroid rays)."""
+    A = np.zeros((3, 3))
+    b = np.zeros(3)
+    for oi, di in zip(o, d):
+        P = np.eye(3) - np.outer(di, di)
+        A += P
+        b += P @ oi
+    return np.linalg.solve(A, b)
+
+
+def _carve(cams: dc.Camera, masks: np.ndarray, lo: np.ndarray, hi: np.ndarray, res: int, agree: float):
+    """Voxel centres of the box [lo, hi] inside the masks of >= ``agree`` of the views seeing them."""
+    H, W = cams.size
+    axes = [np.linspace(lo[i], hi[i], res) for i in range(3)]
+    pts = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    uvp, z = cams.project(torch.tensor(pts)[None].expand(cams.B, -1, -1))
+    u, v = uvp[..., 0].numpy(), uvp[..., 1].numpy()
+    seen = (z.numpy() > 0) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    ui, vi = np.clip(u.astype(int), 0, W - 1), np.clip(v.astype(int), 0, H - 1)
+    inside = np.stack([masks[b][vi[b], ui[b]] for b in range(cams.B)]) & seen
+    n_seen = seen.sum(0)
+    keep = (n_seen >= max(2, cams.B // 2)) & (inside.sum(0) >= agree * n_seen)
+    return pts[keep], (hi - lo) / (res - 1)
+
+
+def visual_hull(cams: dc.Camera, masks: np.ndarray, res: int = 64, agree: float = 0.9):
+    """Voxel centres [V, 3] of the masks' visual hull and the voxel size [3].
+
+    A coarse carve of a generous cube around the point nearest the mask-centroid rays finds
+    the object; a second carve of its padded bounding box gives the resolution.
+    """
+    cams = cams.to(dtype=torch.float64)
+    H, W = cams.size
+    cent = []
+    for m in masks:
+        ys, xs = np.nonzero(m)
+        cent.append([xs.mean() + 0.5, ys.mean() + 0.5] if len(xs) else [W / 2, H / 2])
+    o, d, _ = cams.rays(torch.tensor(cent, dtype=torch.float64)[:, None])
+    c0 = _least_squares_point(o[:, 0].numpy(), d[:, 0].numpy())
+    dist = np.linalg.norm(cams.centers.numpy() - c0, axis=1).mean()
+    half = 1.5 * dist * max(W, H) / (2 * float(cams.K[:, 0].mean()))  # 1.5 half fields of view
+    pts, _ = _carve(cams, masks, c0 - half, c0 + half, 48, agree)
+    if len(pts) < 8:
+        raise InputError("masks/", "the masks do not agree on any 3D region with these cameras "
+                                   "(wrong poses, or masks of different objects?)")
+    step = 2 * half / 47
+    lo, hi = pts.min(0) - 2 * step, pts.max(0) + 2 * step
+    pts, voxel = _carve(cams, masks, lo, hi, res, agree)
+    return pts, voxel
+
+
+def up_direction(cams: dc.Camera) -> np.ndarray:
+    C = cams.centers.double().numpy()
+    cam_up = -cams.R.double().numpy()[:, 1, :].mean(0)  # image -y in world coordinates
+    cam_up /= np.linalg.norm(cam_up)
+    _, s, vt = np.linalg.svd(C - C.mean(0))
+    if len(C) >= 3 and s[2] < 0.3 * s[1]:
+        n = vt[2]
+        return n if n @ cam_up > 0 else -n
+    return cam_up
+
+
+def rotation_y_to(up: np.ndarray) -> np.ndarray:
+    """A rotation taking the canonical y axis to ``up``."""
+    y = np.array([0.0, 1.0, 0.0])
+    v = np.cross(y, up)
+    s, c = np.linalg.norm(v), float(y @ up)
+    if s < 1e-9:
+        return np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
+    w = v / s * math.atan2(s, c)
+    return dc.so3_exp(torch.tensor(w)).numpy()
+
+
+def silhouette_iou(field, cams: dc.Camera, masks: torch.Tensor, cfg: dc.TracerConfig) -> float:
+    with torch.no_grad():
+        hit = dc.render(field, cams, cfg, silhouette=False, normals=False).hit
+    return float((hit & masks).sum() / (hit | masks).sum().clamp_min(1))
+
+
+def run(cfg, workdir: Path) -> dict:
+    workdir = Path(workdir)
+    key = settings_hash(cfg.align, prior_ref(cfg), (workdir / "cameras.json").read_text(), (workdir / "observe.done.json").read_text())
+    if (done := is_done(workdir, "align", key)) and (workdir / "init.json").exists():
+        return done
+    cams, names = load_cameras(workdir)
+    masks, _ = load_observations(workdir)
+    if masks is None:
+        raise InputError(cfg.input, "no masks/: the alignment needs object masks")
+    hull, voxel = visual_hull(cams, masks, cfg.align.hull_resolution)
+    lo, hi = hull.min(0) - voxel / 2, hull.max(0) + voxel / 2
+    centre = (lo + hi) / 2
+    radius = np.linalg.norm(hull - centre, axis=1).max() + np.linalg.norm(voxel) / 2
+    scale = 1.03 * radius
+    up = up_direction(cams)
+    R_up = rotation_y_to(up)
+
+    prior = load_prior(cfg)
+    code = torch.zeros(prior.spec.code_size)
+    field = prior.bind(code)
+    small = cams.to(dtype=torch.float32)
+    sel = np.linspace(0, cams.B - 1, min(cams.B, cfg.align.views)).round().astype(int)
+    small = small[torch.tensor(sel)]
+    factor = cfg.align.image_side / max(small.size)
+    small = small.scaled(factor)
+    m = torch.nn.functional.interpolate(torch.tensor(masks[sel], dtype=torch.float32)[:, None], size=small.size, mode="area")[:, 0] > 0.5
+    rcfg = dc.TracerConfig.preset(cfg.align.renderer)
+    hyps = []
+    for k in range(cfg.align.headings):
+        theta = 2 * math.pi * k / cfg.align.headings
+        R = R_up @ dc.so3_exp(torch.tensor([0.0, theta, 0.0], dtype=torch.float64)).numpy()
+        sim = dc.Sim3.from_matrix(scale, torch.tensor(R), torch.tensor(centre))
+        wf = dc.SimilarityField(field, sim)
+        r, c = wf.bound()
+        hyps.append({"heading_deg": round(math.degrees(theta), 2), "R": R.tolist(),
+                     "iou": silhouette_iou(wf, small, m, replace(rcfg, bound_radius=r, bound_center=c))})
+    best = max(hyps, key=lambda h: h["iou"])
+    write_json(workdir / "init.json", {
+        "sim3": {"scale": scale, "R": best["R"], "t": centre.tolist()},
+        "code": code.tolist(), "up": up.tolist(), "hull_voxels": int(len(hull)), "hull_voxel_size": voxel.tolist(),
+        "hypotheses": hyps, "best_heading_deg": best["heading_deg"], "best_iou": best["iou"],
+    })
+    return mark_done(workdir, "align", key, {"best_iou": round(best["iou"], 4), "scale": round(scale, 4),
+                                              "heading_deg": best["heading_deg"]})

@@ -1,0 +1,113 @@
+"""Stage ``ingest``: frames from a video file (OpenCV) or ``images/`` -> ``frames/`` + ``frames.json``.
+
+Options (``cfg.ingest``): ``stride`` (keep every k-th frame), ``max_frames`` (then thin evenly
+to at most this many), ``max_side`` (resize so the longer side is at most this, keeping the
+aspect), ``blur_reject`` with ``blur_ratio`` (drop frames whose variance of the Laplacian is
+below ``blur_ratio`` times the median: motion-blurred frames hurt matching and silhouettes).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .stage import InputError, is_done, mark_done, native_output_to, settings_hash, write_json
+
+VIDEO_EXT = (".mp4", ".mov", ".avi", ".mkv")
+IMAGE_EXT = (".png", ".jpg", ".jpeg")
+
+
+def find_source(video_dir: Path) -> tuple[str, list[Path]]:
+    """("video", [file]) or ("images", sorted frame files); InputError when there is neither."""
+    video_dir = Path(video_dir)
+    if not video_dir.is_dir():
+        raise InputError(video_dir, "no such directory")
+    img_dir = video_dir / "images"
+    if img_dir.is_dir():
+        files = sorted(p for p in img_dir.iterdir() if p.suffix.lower() in IMAGE_EXT)
+        if not files:
+            raise InputError(img_dir, "no .png or .jpg frames")
+        return "images", files
+    videos = sorted(p for p in video_dir.iterdir() if p.suffix.lower() in VIDEO_EXT)
+    if not videos:
+        raise InputError(video_dir, "no video file (*.mp4|*.mov|*.avi) and no images/ folder")
+    return "video", videos[:1]
+
+
+def _read_video(path: Path, log: Path):
+    with native_output_to(log):
+        cap = cv2.VideoCapture(str(path))
+    if not cap.isOpened():
+        raise InputError(path, "cannot be opened as a video (corrupt or unsupported codec)")
+    i = 0
+    while True:
+        ok, frame = cap.read()
+        if not ok:
+            break
+        yield f"{i:06d}", f"{path.name}:{i}", frame
+        i += 1
+    cap.release()
+    if i == 0:
+        raise InputError(path, "no decodable frames (corrupt video?)")
+
+
+def _read_images(files: list[Path]):
+    for p in files:
+        img = cv2.imread(str(p), cv2.IMREAD_COLOR)
+        if img is None:
+            raise InputError(p, "unreadable image")
+        yield p.stem, str(p.name), img
+
+
+def sharpness(img: np.ndarray) -> float:
+    """Variance of the Laplacian of the grey image: low for blurred frames."""
+    return float(cv2.Laplacian(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY), cv2.CV_64F).var())
+
+
+def run(cfg, workdir: Path) -> dict:
+    workdir = Path(workdir)
+    kind, files = find_source(Path(cfg.input))
+    key = settings_hash(cfg.ingest, [str(f) for f in files], [f.stat().st_mtime_ns for f in files])
+    if (done := is_done(workdir, "ingest", key)) and (workdir / "frames.json").exists():
+        return done
+    c = cfg.ingest
+    workdir.mkdir(parents=True, exist_ok=True)
+    frames = list(_read_video(files[0], workdir / "ingest.log") if kind == "video" else _read_images(files))
+    sizes = {f[2].shape[:2] for f in frames}
+    if len(sizes) > 1:
+        first = frames[0][2].shape[:2]
+        odd = next(f for f in frames if f[2].shape[:2] != first)
+        raise InputError(Path(cfg.input) / (odd[1] if kind == "images" else ""),
+                         f"frames of mixed sizes: {odd[2].shape[1]}x{odd[2].shape[0]} vs {first[1]}x{first[0]}")
+    keep = list(range(0, len(frames), max(1, int(c.stride))))
+    sharp = {i: sharpness(frames[i][2]) for i in keep}
+    rejected = []
+    if c.blur_reject and len(keep) > 2:
+        med = float(np.median(list(sharp.values())))
+        rejected = [i for i in keep if sharp[i] < c.blur_ratio * med]
+        keep = [i for i in keep if i not in rejected]
+    if c.max_frames and len(keep) > c.max_frames:
+        keep = [keep[round(j)] for j in np.linspace(0, len(keep) - 1, int(c.max_frames))]
+    if not keep:
+        raise InputError(cfg.input, "no frames left after stride and blur rejection")
+    H, W = frames[0][2].shape[:2]
+    scale = min(1.0, c.max_side / max(H, W)) if c.max_side else 1.0
+    size = (round(W * scale), round(H * scale))
+    out = workdir / "frames"
+    out.mkdir(parents=True, exist_ok=True)
+    for old in out.glob("*.png"):
+        old.unlink()
+    records = []
+    for i in keep:
+        name, source, img = frames[i]
+        if scale != 1.0:
+            img = cv2.resize(img, size, interpolation=cv2.INTER_AREA)
+        cv2.imwrite(str(out / f"{name}.png"), img)
+        records.append({"name": name, "source": source, "index": i, "sharpness": round(sharp[i], 2)})
+    write_json(workdir / "frames.json", {
+        "source_kind": kind, "width": size[0], "height": size[1], "source_size": [W, H], "scale": scale,
+        "frames": records, "rejected_blurry": [frames[i][0] for i in rejected],
+    })
+    return mark_done(workdir, "ingest", key, {"frames": len(records), "rejected_blurry": len(rejected),
+                                               "size": [size[0], size[1]]})

@@ -1,0 +1,188 @@
+"""Stage ``optimize``: fit the shape code and the canonical-to-world similarity to the frames.
+
+Adam on the losses the observations allow: DIST's silhouette loss where masks exist, the
+depth loss where depth exists (only with given, metric poses: COLMAP's world has no metric
+scale), and the code regulariser. Each step renders ``views_per_step`` random views at a
+reduced size with the ``renderer`` preset. Restarts: the mean code and ``restarts`` random
+codes each run ``restart_iters`` steps; the lowest loss continues. A checkpoint every
+``ckpt_every`` steps holds everything the loop needs (code, similarity, Adam moments, the
+view sampler's state), so a killed run resumes and ends where an uninterrupted one would.
+Writes ``optim/ckpt.pt``, ``optim/log.csv``, ``optim/result.json``, ``optim/previews/``.
+"""
+from __future__ import annotations
+
+import csv
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+import dist_core as dc
+from dist_core import losses
+
+from .observe import load as load_observations
+from .poses import load_cameras
+from .prior import load_prior, prior_ref
+from .stage import is_done, mark_done, read_json, settings_hash, write_json
+
+
+class Problem:
+    """Views, observations and the prior at the optimisation's image size."""
+
+    def __init__(self, cfg, workdir: Path):
+        self.cfg = cfg
+        cams, self.names = load_cameras(workdir, dtype=torch.float32)
+        masks, depth = load_observations(workdir)
+        factor = cfg.optim.image_side / max(cams.size)
+        self.cams = cams.scaled(factor)
+        size = self.cams.size
+        self.masks = None if masks is None else torch.nn.functional.interpolate(
+            torch.tensor(masks, dtype=torch.float32)[:, None], size=size, mode="area")[:, 0] > 0.5
+        poses = read_json(workdir / "poses.done.json")
+        self.use_depth = depth is not None and poses["poses_source"] != "colmap" and cfg.optim.w_depth > 0
+        self.depth = None
+        if self.use_depth:
+            d = torch.tensor(depth)[:, None]
+            # Nearest sampling keeps sparse depth sparse; missing pixels stay 0.
+            self.depth = torch.nn.functional.interpolate(d, size=size, mode="nearest")[:, 0]
+        self.prior = load_prior(cfg)
+        self.rcfg = dc.TracerConfig.preset(cfg.optim.renderer, gradient=cfg.optim.gradient)
+
+    def field(self, code, sim):
+        return dc.SimilarityField(self.prior.bind(code), sim)
+
+    def loss(self, code, sim, views):
+        wf = self.field(code, sim)
+        r, c = wf.bound()
+        out = dc.render(wf, self.cams[views], replace(self.rcfg, bound_radius=r, bound_center=c), normals=False)
+        terms = {"code": self.cfg.optim.w_code * losses.code_regularizer(code)}
+        if self.masks is not None:
+            terms["silhouette"] = self.cfg.optim.w_sil * losses.silhouette_loss(out, self.masks[views])
+        if self.use_depth:
+            terms["depth"] = self.cfg.optim.w_depth * losses.depth_loss(out, self.depth[views])
+        iou = float((out.hit & self.masks[views]).sum() / (out.hit | self.masks[views]).sum().clamp_min(1)) if self.masks is not None else float("nan")
+        return sum(terms.values()), terms, iou, out
+
+
+def _params(init: dict, code0: torch.Tensor):
+    s = init["sim3"]
+    sim = dc.Sim3.from_matrix(s["scale"], torch.tensor(s["R"]), torch.tensor(s["t"]))
+    code = code0.clone().requires_grad_(True)
+    for p in sim.parameters():
+        p.requires_grad_(True)
+    return code, sim
+
+
+def _optimizer(cfg, code, sim):
+    return torch.optim.Adam([{"params": [code], "lr": cfg.optim.lr_code},
+                             {"params": sim.parameters(), "lr": cfg.optim.lr_sim}])
+
+
+def _save(path: Path, state: dict) -> None:
+    tmp = path.with_suffix(".tmp")
+    torch.save(state, tmp)
+    tmp.replace(path)  # atomic: a kill never leaves half a checkpoint
+
+
+def _preview(prob: Problem, code, sim, frames_dir: Path, out: Path, view: int = 0) -> None:
+    with torch.no_grad():
+        wf = prob.field(code, sim)
+        r, c = wf.bound()
+        o = dc.render(wf, prob.cams[[view]], replace(prob.rcfg, bound_radius=r, bound_center=c))
+    H, W = prob.cams.size
+    img = cv2.resize(cv2.imread(str(frames_dir / f"{prob.names[view]}.png")), (W, H), interpolation=cv2.INTER_AREA)
+    hit = o.hit[0].numpy()
+    over = img.copy()
+    over[hit] = (0.5 * over[hit] + 0.5 * np.array([60, 200, 60])).astype(np.uint8)
+    if prob.masks is not None:
+        edge = cv2.morphologyEx(prob.masks[view].numpy().astype(np.uint8), cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 0
+        over[edge] = (0, 0, 255)
+    nrm = ((o.normal[0].numpy() * 0.5 + 0.5) * 255 * hit[..., None]).astype(np.uint8)[..., ::-1]
+    cv2.imwrite(str(out), np.concatenate([over, nrm], 1))
+
+
+def _restarts(cfg, prob: Problem, init: dict, rng: np.random.Generator):
+    """Mean code plus random codes, a few steps each; the lowest final loss wins."""
+    L = prob.prior.spec.code_size
+    starts = [torch.tensor(init["code"], dtype=torch.float32)]
+    starts += [torch.tensor(rng.normal(0, cfg.optim.restart_sigma, L), dtype=torch.float32) for _ in range(cfg.optim.restarts)]
+    if len(starts) == 1:
+        return starts[0], []
+    scores = []
+    for s in starts:
+        code, sim = _params(init, s)
+        opt = _optimizer(cfg, code, sim)
+        for _ in range(cfg.optim.restart_iters):
+            views = torch.tensor(rng.choice(prob.cams.B, min(cfg.optim.views_per_step, prob.cams.B), replace=False))
+            loss, *_ = prob.loss(code, sim, views)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+        scores.append(float(loss))
+    return starts[int(np.argmin(scores))], scores
+
+
+def run(cfg, workdir: Path, progress=None) -> dict:
+    workdir = Path(workdir)
+    key = settings_hash(cfg.optim, prior_ref(cfg), cfg.seed, (workdir / "init.json").read_text())
+    if done := is_done(workdir, "optimize", key):
+        return done
+    out = workdir / "optim"
+    (out / "previews").mkdir(parents=True, exist_ok=True)
+    prob = Problem(cfg, workdir)
+    init = read_json(workdir / "init.json")
+    ckpt_path = out / "ckpt.pt"
+    ckpt = torch.load(ckpt_path, weights_only=False) if ckpt_path.exists() else None
+    if ckpt is not None and ckpt["key"] != key:
+        ckpt = None  # settings changed: start over
+    t0 = time.perf_counter()
+    if ckpt is None:
+        rng = np.random.default_rng(cfg.seed)
+        code0, restart_scores = _restarts(cfg, prob, init, rng)
+        code, sim = _params(init, code0)
+        opt = _optimizer(cfg, code, sim)
+        start, rows, elapsed = 0, [], 0.0
+    else:
+        code, sim = _params(init, ckpt["code"])
+        for p, v in zip(sim.parameters(), ckpt["sim"]):
+            p.data.copy_(v)
+        opt = _optimizer(cfg, code, sim)
+        opt.load_state_dict(ckpt["opt"])
+        rng = np.random.default_rng()
+        rng.bit_generator.state = ckpt["rng"]
+        start, rows, elapsed, restart_scores = ckpt["it"], ckpt["rows"], ckpt["elapsed"], ckpt["restart_scores"]
+    frames_dir = workdir / "frames"
+    for it in range(start, cfg.optim.iters):
+        views = torch.tensor(rng.choice(prob.cams.B, min(cfg.optim.views_per_step, prob.cams.B), replace=False))
+        loss, terms, iou, _ = prob.loss(code, sim, views)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        rows.append({"iter": it, "loss": float(loss), **{k: float(v) for k, v in terms.items()}, "iou": round(iou, 4),
+                     "scale": float(sim.scale), "seconds": round(elapsed + time.perf_counter() - t0, 2)})
+        if progress:
+            progress(it + 1, cfg.optim.iters, rows[-1])
+        if (it + 1) % cfg.optim.preview_every == 0 or it + 1 == cfg.optim.iters:
+            _preview(prob, code, sim, frames_dir, out / "previews" / f"iter_{it + 1:04d}.png")
+        if (it + 1) % cfg.optim.ckpt_every == 0 or it + 1 == cfg.optim.iters:
+            _save(ckpt_path, {"key": key, "it": it + 1, "code": code.detach().clone(),
+                              "sim": [p.detach().clone() for p in sim.parameters()], "opt": opt.state_dict(),
+                              "rng": rng.bit_generator.state, "rows": rows, "restart_scores": restart_scores,
+                              "elapsed": elapsed + time.perf_counter() - t0})
+    with open(out / "log.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=sorted({k for r in rows for k in r}, key=list(rows[0]).index if rows else None))
+        w.writeheader()
+        w.writerows(rows)
+    with torch.no_grad():
+        final_iou = np.mean([prob.loss(code, sim, torch.tensor([v]))[2] for v in range(prob.cams.B)]) if prob.masks is not None else None
+    result = {"code": code.detach().tolist(),
+              "sim3": {"scale": float(sim.scale), "R": sim.R.detach().tolist(), "t": sim.trans.detach().tolist()},
+              "iters": cfg.optim.iters, "final_loss": rows[-1]["loss"] if rows else None,
+              "mean_iou_all_views": None if final_iou is None else float(final_iou),
+              "used_depth": prob.use_depth, "restart_losses": restart_scores}
+    write_json(out / "result.json", result)
+    return mark_done(workdir, "optimize", key, {"iters": cfg.optim.iters, "final_loss": result["final_loss"],
+                                                "mean_iou": result["mean_iou_all_views"], "used_depth": prob.use_depth})

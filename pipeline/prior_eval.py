@@ -1,0 +1,317 @@
+"""Quality of a trained prior, measured by one command:
+
+    python -m pipeline.prior_eval --prior models/chair [--n-test 20] [--iters 800] [--out DIR]
+    python -m pipeline.prior_eval --compare runs/chair-8x512 runs/chair-8x256 runs/chair-6x192
+
+Reads the prior's own ``config.yaml`` (written by ``dist-train``) for its category, held-out
+seeds, validation meshes and evaluation settings, then reports Chamfer x1000 (DESIGN.md:
+squared distances, mean per direction, summed; 30,000 points a side, canonical frame):
+
+- ``test``: held-out procedural shapes, codes fitted to dense SDF samples with DeepSDF's
+  reconstruction protocol (800 Adam steps at lr 5e-3, x0.1 at half, code init N(0, 0.01^2),
+  8000 samples a step, clamped L1 + 1e-4 mean(z^2));
+- ``validation``: the held-out real meshes, the same way (ground truth: their visible faces);
+- ``train``: training shapes with their learned codes (no fitting);
+- ``mean shape``: code 0 against the held-out procedural shapes, the yardstick.
+
+Writes ``report.md``, ``report.json`` and ``grid.png`` (held-out ground truth beside its
+reconstruction) into the prior's folder (or ``--out``), plus the seconds to render one
+128x128 frame with the ``dist`` tracer preset.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import torch
+from omegaconf import OmegaConf
+
+import dist_core as dc
+from dist_core.decoder import bf16_supported
+
+from . import sdf_samples
+from .train import EvalConfig, TrainApp, clamped_l1, resolve_sources
+
+
+def reconstruct(dec: dc.Decoder, pos: np.ndarray, neg: np.ndarray, cfg: EvalConfig,
+                clamp: float = 0.1, seed: int = 0) -> tuple[torch.Tensor, list[float]]:
+    """DeepSDF's code fit to SDF samples (pos [P, 4], neg [N, 4] rows x, y, z, sdf):
+    (code [L], loss of every iteration). The decoder stays fixed, in eval mode."""
+    gen = torch.Generator().manual_seed(seed)
+    dec.eval()
+    for prm in dec.parameters():
+        prm.requires_grad_(False)
+    pos_t, neg_t = torch.from_numpy(pos), torch.from_numpy(neg)
+    code = (torch.randn(dec.code_size, generator=gen) * cfg.code_init_std).requires_grad_(True)
+    opt = torch.optim.Adam([code], lr=cfg.lr)
+    field = dec.bind(code)
+    half = cfg.samples_per_iter // 2
+    losses = []
+    for it in range(cfg.iters):
+        if it == cfg.iters // 2:
+            opt.param_groups[0]["lr"] = cfg.lr * 0.1
+        parts = [t[torch.randint(len(t), (half,), generator=gen)] for t in (pos_t, neg_t) if len(t)]
+        rows = torch.cat(parts)
+        pred = field(rows[:, :3])
+        loss = clamped_l1(pred, rows[:, 3], clamp) + cfg.code_reg * code.pow(2).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    for prm in dec.parameters():
+        prm.requires_grad_(True)
+    return code.detach(), losses
+
+
+def decoder_mesh(dec: dc.Decoder, code: torch.Tensor, resolution: int) -> tuple[np.ndarray, np.ndarray]:
+    """Marching cubes of the decoder at ``code`` [L] over [-1, 1]^3 (bf16 where fast)."""
+    dtype = torch.bfloat16 if bf16_supported("cpu") else torch.float32
+    field = dec.bind(code.detach()).for_marching(dtype)
+    # A trained decoder is only roughly 1-Lipschitz: a looser bound keeps thin parts.
+    return dc.marching_cubes(field, resolution=resolution, lipschitz=2.0)
+
+
+def shade(verts: np.ndarray, faces: np.ndarray, size: int = 160) -> np.ndarray:
+    """A grey Lambert image [size, size] of a canonical mesh from the front-right-above."""
+    import open3d as o3d
+    import open3d.core as o3c
+
+    img = np.ones((size, size))
+    if len(faces) == 0:
+        return img
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3c.Tensor(verts.astype(np.float32)), o3c.Tensor(faces.astype(np.uint32)))
+    eye = np.array([1.6, 1.0, 2.2])
+    rays = scene.create_rays_pinhole(fov_deg=45, center=[0, 0, 0], eye=(eye / np.linalg.norm(eye) * 2.6).tolist(),
+                                     up=[0, 1, 0], width_px=size, height_px=size)
+    ans = scene.cast_rays(rays)
+    hit = np.isfinite(ans["t_hit"].numpy())
+    light = np.array([0.4, 0.8, 0.5]) / np.linalg.norm([0.4, 0.8, 0.5])
+    img = np.where(hit, 0.25 + 0.75 * np.abs(ans["primitive_normals"].numpy() @ light), 1.0)
+    return img[::-1]  # Open3D's first image row is the bottom one
+
+
+def render_seconds(dec: dc.Decoder, code: torch.Tensor, size: int = 128, repeats: int = 3) -> float:
+    """Median seconds of one ``size`` x ``size`` frame of the prior, ``dist`` preset."""
+    from .bench import scene_camera
+
+    field, cams, cfg = dec.bind(code.detach()), scene_camera(size), dc.TracerConfig.preset("dist")
+    times = []
+    with torch.no_grad():
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            dc.render(field, cams, cfg, silhouette=False)
+            times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+@dataclass
+class Item:
+    name: str
+    chamfer: float  # x1000; nan when the reconstruction has no surface
+    gt: tuple[np.ndarray, np.ndarray]
+    rec: tuple[np.ndarray, np.ndarray]
+
+
+def _gt_points(shape, cfg: EvalConfig) -> np.ndarray:
+    if hasattr(shape, "path"):  # mesh file: its visible faces, like its training samples
+        return shape.surface_points(cfg.chamfer_points, seed=1)
+    return dc.sample_surface(*shape.mesh(cfg.resolution), cfg.chamfer_points, seed=1)
+
+
+def _chamfer(points: np.ndarray, mesh: tuple[np.ndarray, np.ndarray], n: int) -> float:
+    if len(mesh[1]) == 0:
+        return float("nan")
+    return 1000.0 * dc.chamfer(points, dc.sample_surface(*mesh, n, seed=2))
+
+
+def _stats(items: list[Item]) -> dict:
+    vals = [i.chamfer for i in items]
+    ok = [v for v in vals if np.isfinite(v)]
+    return {"n": len(vals), "failed": len(vals) - len(ok),
+            "mean": float(np.mean(ok)) if ok else None, "median": float(np.median(ok)) if ok else None,
+            "per_shape": {i.name: i.chamfer for i in items}}
+
+
+def evaluate(prior: str | Path, cfg: EvalConfig | None = None, cache: str | Path | None = None,
+             out: str | Path | None = None,
+             progress: Callable[..., None] | None = None) -> dict:
+    """Evaluate the prior in ``prior`` (a dist-train output); ``cfg`` overrides its eval
+    settings. Writes report.md / report.json / grid.png to ``out`` (default: ``prior``)."""
+    root = Path(prior)
+    app = OmegaConf.merge(OmegaConf.structured(TrainApp), OmegaConf.load(root / "config.yaml"))
+    p = app.prior
+    cfg = cfg or OmegaConf.to_object(p.eval)
+    out = Path(out or root)
+    cache = Path(cache or app.cache).expanduser()
+    progress = progress or (lambda *a, **k: None)
+    dec = dc.Decoder.load(root)
+    names = json.loads((root / "split.json").read_text())["train"]
+    clamp = float(p.training.clamp)
+    missing = [m.folder for m in p.source.meshes if not Path(m.folder).is_dir()]
+    split = resolve_sources(p.source, with_meshes=not missing)
+    samp = sdf_samples.SamplingConfig(n=cfg.samples, seed=1)  # not the training draw
+    sets: dict[str, list[Item]] = {"test": [], "validation": [], "train": [], "mean shape": []}
+    jobs = ([("test", s) for s in split.test[: cfg.n_test]] + [("validation", s) for s in split.validation])
+    train_pick = list(range(len(names)))[:: max(1, len(names) // max(1, cfg.n_train))][: cfg.n_train]
+    total = len(jobs) + len(train_pick)
+    fit_seconds = []
+    mean_mesh = decoder_mesh(dec, torch.zeros(dec.code_size), cfg.resolution)
+    for k, (role, shape) in enumerate(jobs):
+        pos, neg = sdf_samples.load(sdf_samples.cached(shape, samp, cache))
+        t0 = time.perf_counter()
+        code, _ = reconstruct(dec, pos, neg, cfg, clamp, seed=k)
+        fit_seconds.append(time.perf_counter() - t0)
+        gt_pts = _gt_points(shape, cfg)
+        rec = decoder_mesh(dec, code, cfg.resolution)
+        gt_mesh = shape.mesh(cfg.resolution)
+        sets[role].append(Item(shape.name, _chamfer(gt_pts, rec, cfg.chamfer_points), gt_mesh, rec))
+        if role == "test":
+            sets["mean shape"].append(Item(shape.name, _chamfer(gt_pts, mean_mesh, cfg.chamfer_points),
+                                           gt_mesh, mean_mesh))
+        progress("evaluate", k + 1, total)
+    for j, i in enumerate(train_pick):
+        shape = split.train[i] if i < len(split.train) and split.train[i].name == names[i] else None
+        if shape is None:  # the training set is not available here (mesh folders missing)
+            continue
+        rec = decoder_mesh(dec, dec.codes[i], cfg.resolution)
+        sets["train"].append(Item(shape.name, _chamfer(_gt_points(shape, cfg), rec, cfg.chamfer_points),
+                                  shape.mesh(cfg.resolution), rec))
+        progress("evaluate", len(jobs) + j + 1, total)
+    code0 = dec.codes[0] if dec.codes is not None else torch.zeros(dec.code_size)
+    log = _read_log(root / "log.csv")
+    report = {
+        "prior": str(root), "category": p.source.category,
+        "decoder": dec.spec.to_specs(), "parameters": sum(x.numel() for x in dec.parameters()),
+        "files_mb": round(sum(f.stat().st_size for f in root.rglob("*.pth")) / 2**20, 2),
+        "epochs": dec.epoch, "train_minutes": log.get("train_minutes"),
+        "render_seconds_128_dist": round(render_seconds(dec, code0), 3),
+        "fit_seconds_per_shape": round(float(np.mean(fit_seconds)), 2) if fit_seconds else None,
+        "settings": {k: getattr(cfg, k) for k in cfg.__dataclass_fields__},
+        "missing_mesh_folders": missing,
+        "chamfer_x1000": {k: _stats(v) for k, v in sets.items()},
+    }
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "report.json").write_text(json.dumps(report, indent=2))
+    (out / "report.md").write_text(_markdown(report))
+    _grid(sets["test"][: (cfg.grid + 1) // 2] + sets["validation"][: cfg.grid // 2]
+          or sets["test"][: cfg.grid], out / "grid.png")
+    return report
+
+
+def _read_log(path: Path) -> dict:
+    if not path.exists():
+        return {}
+    rows = path.read_text().splitlines()[1:]
+    if not rows:
+        return {}
+    last = rows[-1].split(",")
+    return {"train_minutes": round(float(last[-1]) / 60, 2), "final_loss": float(last[1])}
+
+
+def _markdown(r: dict) -> str:
+    net = r["decoder"]["NetworkSpecs"]
+    lines = [
+        f"# Prior `{r['category']}`: quality report",
+        "",
+        f"Decoder {len(net['dims'])}x{net['dims'][0]}, code {r['decoder']['CodeLength']}, "
+        f"{r['parameters']:,} parameters, checkpoint files {r['files_mb']} MB; "
+        f"{r['epochs']} epochs in {r['train_minutes']} min of training; "
+        f"one 128x128 frame with the `dist` preset: {r['render_seconds_128_dist']} s.",
+        "",
+        "Chamfer x1000 (squared distances, mean per direction, summed; "
+        f"{r['settings']['chamfer_points']} points a side, canonical frame). Reconstruction: "
+        f"{r['settings']['iters']} Adam steps from {r['settings']['samples']} SDF samples "
+        f"(DeepSDF's protocol), meshes at {r['settings']['resolution']}^3.",
+        "",
+        "| set | shapes | mean | median |",
+        "|---|---|---|---|",
+    ]
+    fmt = lambda v: "n/a" if v is None else f"{v:.3f}"  # noqa: E731
+    for k, s in r["chamfer_x1000"].items():
+        failed = f" ({s['failed']} without surface)" if s["failed"] else ""
+        lines.append(f"| {k} | {s['n']}{failed} | {fmt(s['mean'])} | {fmt(s['median'])} |")
+    if r["missing_mesh_folders"]:
+        lines += ["", f"Mesh folders not found here (their rows are empty): {r['missing_mesh_folders']}"]
+    lines += ["", "![held-out ground truth (left) and reconstruction (right)](grid.png)", ""]
+    return "\n".join(lines)
+
+
+def _grid(items: list[Item], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    if not items:
+        return
+    fig, axes = plt.subplots(len(items), 2, figsize=(4, 2 * len(items)), squeeze=False)
+    for row, it in zip(axes, items):
+        for ax, mesh, label in zip(row, (it.gt, it.rec), ("ground truth", f"ours  CD {it.chamfer:.2f}")):
+            ax.imshow(shade(*mesh), cmap="gray", vmin=0, vmax=1)
+            ax.set_title(f"{it.name}\n{label}" if label == "ground truth" else label, fontsize=7)
+            ax.axis("off")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def compare(reports: list[dict]) -> str:
+    """A Markdown table of what accuracy costs in time, one row per evaluated prior."""
+    lines = ["| decoder | code | parameters | MB | epochs | train min | render 128px s | "
+             "held-out median | held-out mean | mean-shape median |", "|---" * 10 + "|"]
+    fmt = lambda v: "n/a" if v is None else f"{v:.3f}"  # noqa: E731
+    for r in reports:
+        dims = r["decoder"]["NetworkSpecs"]["dims"]
+        c = r["chamfer_x1000"]
+        lines.append(f"| {len(dims)}x{dims[0]} | {r['decoder']['CodeLength']} | {r['parameters']:,} | "
+                     f"{r['files_mb']} | {r['epochs']} | {r['train_minutes']} | {r['render_seconds_128_dist']} | "
+                     f"{fmt(c['test']['median'])} | {fmt(c['test']['mean'])} | {fmt(c['mean shape']['median'])} |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
+    from rich.console import Console
+    from rich.progress import Progress
+
+    ap = argparse.ArgumentParser(prog="python -m pipeline.prior_eval", description=__doc__.split("\n")[0])
+    ap.add_argument("--prior", help="a dist-train output folder")
+    ap.add_argument("--compare", nargs="+", metavar="DIR",
+                    help="print the accuracy/time table of evaluated priors (their report.json) and exit")
+    ap.add_argument("--n-test", type=int, help="held-out procedural shapes (default: config)")
+    ap.add_argument("--n-train", type=int, help="training shapes (default: config)")
+    ap.add_argument("--iters", type=int, help="reconstruction steps (default: config, 800)")
+    ap.add_argument("--samples", type=int, help="dense SDF samples per shape")
+    ap.add_argument("--resolution", type=int, help="marching-cubes grid")
+    ap.add_argument("--cache", help="sample cache (default: the prior's)")
+    ap.add_argument("--out", help="report folder (default: the prior's)")
+    ap.add_argument("--threads", type=int, help="torch threads")
+    a = ap.parse_args(argv)
+    if a.compare:
+        print(compare([json.loads((Path(d) / "report.json").read_text()) for d in a.compare]))
+        return
+    if not a.prior:
+        ap.error("--prior or --compare is required")
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    app = OmegaConf.merge(OmegaConf.structured(TrainApp), OmegaConf.load(Path(a.prior) / "config.yaml"))
+    cfg = OmegaConf.to_object(app.prior.eval)
+    over = {k: v for k, v in (("n_test", a.n_test), ("n_train", a.n_train), ("iters", a.iters),
+                              ("samples", a.samples), ("resolution", a.resolution)) if v is not None}
+    cfg = replace(cfg, **over)
+    console = Console()
+    with Progress(console=console, transient=True) as bar:
+        task = bar.add_task("evaluating", total=None)
+        rep = evaluate(a.prior, cfg, a.cache, a.out,
+                       lambda stage, done, total: bar.update(task, completed=done, total=total))
+    console.print(_markdown(rep))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,424 @@
+"""`dist-train`: DeepSDF auto-decoder training of a category prior (Hydra app).
+
+    dist-train prior=chair out=models/chair                 # the committed config
+    dist-train prior=sofa out=runs/sofa training.epochs=50 samples.n=20000
+    dist-train prior=chair out=runs/c prior.source.procedural=false   # mesh folders only
+
+Rerunning with the same ``out`` resumes from ``ModelParameters/latest.pth`` (``resume=false``
+starts over). Output, in DeepSDF's experiment layout so ``dist_core.Decoder.load(out)`` reads
+it like an official checkpoint:
+
+    out/specs.json                      network (CodeLength, NetworkSpecs) + training specs
+    out/ModelParameters/{latest,<epoch>}.pth
+    out/LatentCodes/{latest,<epoch>}.pth        one code per training shape, split.json order
+    out/OptimizerParameters/latest.pth  Adam state, epoch, seconds trained (for resuming)
+    out/split.json                      training shape names (code order), validation, test
+    out/config.yaml                     the resolved config
+    out/log.csv                         one row per epoch
+
+Training follows DeepSDF (REFERENCE.md), scaled to CPU-sized data: per batch
+``scenes_per_batch`` shapes x ``samples_per_scene`` samples (half sdf > 0, half <= 0);
+L1 between the prediction and the target, both clamped to +-clamp; code regulariser
+``code_reg * min(1, epoch / code_reg_ramp) * mean ||z||`` (``clamped_l1`` says how its
+gradient differs); codes an embedding with max norm
+``code_max_norm`` initialised N(0, (code_init_std / sqrt(L))^2); Adam with the decoder and
+the codes as two parameter groups, both rates halved every ``lr_halve_every`` epochs.
+Batches are drawn from a generator seeded by (seed, epoch), so a resumed run draws what the
+uninterrupted one would have.
+"""
+from __future__ import annotations
+
+import csv
+import json
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable, Optional
+
+import numpy as np
+import torch
+from hydra.core.config_store import ConfigStore
+from omegaconf import MISSING, DictConfig, OmegaConf
+
+import dist_core as dc
+from dist_core.decoder import bf16_supported
+
+from . import sdf_samples
+from .shapes import load_shape, list_meshes, make
+
+CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
+LOG_COLUMNS = ["epoch", "loss", "sdf_loss", "reg_loss", "lr_decoder", "lr_codes",
+               "epoch_seconds", "train_seconds"]
+
+
+# -- configs ----------------------------------------------------------------------------------
+
+@dataclass
+class MeshFolderConfig:
+    folder: str = MISSING  # .obj/.ply/.off/.stl files; relative paths from the current dir
+    rotate_y_deg: float = 0.0  # turns the folder's front to +z
+    long_axis_x: bool = False  # turn meshes whose z extent exceeds x by 90 degrees (tables)
+    validation: list[str] = field(default_factory=list)  # file stems held out of training
+
+
+@dataclass
+class SourceConfig:
+    category: str = MISSING
+    procedural: bool = True  # procedural shapes of `category` join the training set
+    train_seeds: list[int] = field(default_factory=lambda: [0, 200])  # [start, stop)
+    test_seeds: list[int] = field(default_factory=lambda: [10000, 10020])  # held out
+    meshes: list[MeshFolderConfig] = field(default_factory=list)
+
+
+@dataclass
+class DecoderConfig:
+    code_size: int = 64
+    dims: list[int] = field(default_factory=lambda: [192] * 6)
+    latent_in: list[int] = field(default_factory=lambda: [3])
+    dropout_prob: float = 0.0  # DeepSDF: 0.2 on every hidden layer; 0 disables dropout
+    weight_norm: bool = True
+
+    def spec(self) -> dc.DecoderSpec:
+        n = len(self.dims)
+        return dc.DecoderSpec(
+            code_size=self.code_size, dims=tuple(self.dims),
+            dropout=tuple(range(n)) if self.dropout_prob > 0 else None,
+            dropout_prob=self.dropout_prob, norm_layers=tuple(range(n)),
+            latent_in=tuple(self.latent_in), weight_norm=self.weight_norm)
+
+
+@dataclass
+class SamplesConfig:
+    n: int = 30000  # per shape; DeepSDF uses 500,000
+    uniform_frac: float = 0.06
+    seed: int = 0
+    surface_resolution: int = 128
+
+    def sampling(self) -> sdf_samples.SamplingConfig:
+        return sdf_samples.SamplingConfig(self.n, self.uniform_frac, self.seed, self.surface_resolution)
+
+
+@dataclass
+class TrainingConfig:
+    epochs: int = 500
+    scenes_per_batch: int = 16
+    samples_per_scene: int = 2048
+    lr_decoder: float = 5e-4
+    lr_codes: float = 1e-3
+    lr_halve_every: int = 125  # DeepSDF: 500 of 2001 epochs
+    clamp: float = 0.1
+    code_reg: float = 1e-4
+    code_reg_ramp: int = 25  # epochs; DeepSDF: 100 of 2001
+    code_init_std: float = 1.0  # x 1 / sqrt(code_size)
+    code_max_norm: float = 1.0
+    checkpoint_every: int = 25
+    keep_snapshots: int = 2  # numbered snapshots kept besides latest
+    bf16: str = "auto"  # auto (where the CPU has AVX512-BF16/AMX), on, off
+    seed: int = 0
+    threads: Optional[int] = None  # torch threads; null: torch's default
+    max_minutes: Optional[float] = None  # stop after this much training (checkpointed)
+
+
+@dataclass
+class EvalConfig:
+    n_test: int = 20  # held-out procedural shapes (from source.test_seeds)
+    n_train: int = 20  # training shapes reconstructed from their learned codes
+    iters: int = 800  # DeepSDF's reconstruction: 800 Adam steps, lr x0.1 at half
+    lr: float = 5e-3
+    samples_per_iter: int = 8000
+    code_init_std: float = 0.01
+    code_reg: float = 1e-4
+    samples: int = 100000  # dense SDF samples of each evaluated shape
+    resolution: int = 128  # marching cubes of reconstructions and procedural ground truth
+    chamfer_points: int = 30000
+    grid: int = 8  # shapes in the PNG grid
+
+
+@dataclass
+class PriorConfig:
+    name: str = MISSING
+    source: SourceConfig = field(default_factory=SourceConfig)
+    decoder: DecoderConfig = field(default_factory=DecoderConfig)
+    samples: SamplesConfig = field(default_factory=SamplesConfig)
+    training: TrainingConfig = field(default_factory=TrainingConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+
+
+@dataclass
+class TrainApp:
+    prior: PriorConfig = field(default_factory=PriorConfig)
+    out: str = MISSING
+    cache: str = "~/.cache/dist-recon/sdf_samples"  # sample files, shared by runs with the same settings
+    resume: bool = True
+
+
+ConfigStore.instance().store(name="train_schema", node=TrainApp)
+
+
+def compose(overrides: list[str] | None = None) -> DictConfig:
+    """The training config as ``dist-train`` would build it (for tests and scripts)."""
+    from hydra import compose as h_compose, initialize_config_dir
+
+    with initialize_config_dir(str(CONFIG_DIR), version_base=None):
+        return h_compose("train", overrides=list(overrides or []))
+
+
+# -- shape sources ----------------------------------------------------------------------------
+
+@dataclass
+class Split:
+    """Shapes by role: ``train`` (code order), ``validation`` (held-out meshes), ``test``
+    (held-out procedural)."""
+
+    train: list
+    validation: list
+    test: list
+
+
+def resolve_sources(src: SourceConfig, with_meshes: bool = True) -> Split:
+    train, val, test = [], [], []
+    if src.procedural:
+        train += [make(src.category, s) for s in range(*src.train_seeds)]
+        test += [make(src.category, s) for s in range(*src.test_seeds)]
+    if with_meshes:
+        for m in src.meshes:
+            held = set(m.validation)
+            paths = list_meshes(m.folder)
+            missing = held - {p.stem for p in paths}
+            if missing:
+                raise ValueError(f"validation meshes not in {m.folder}: {sorted(missing)}")
+            for p in paths:
+                shape = load_shape(p, src.category, m.rotate_y_deg, m.long_axis_x)
+                (val if p.stem in held else train).append(shape)
+    if not train:
+        raise ValueError("no training shapes: enable source.procedural or add source.meshes")
+    return Split(train, val, test)
+
+
+# -- training ---------------------------------------------------------------------------------
+
+Progress = Callable[..., None]  # progress(stage, completed, total, **info)
+
+
+def _use_bf16(mode: str) -> bool:
+    mode = str(mode).lower()
+    if mode in ("auto",):
+        return bf16_supported("cpu")
+    if mode in ("on", "true"):
+        return True
+    if mode in ("off", "false"):
+        return False
+    raise ValueError(f"training.bf16 must be auto, on or off, got {mode!r}")
+
+
+def _lrs(t: TrainingConfig, epoch: int) -> tuple[float, float]:
+    f = 0.5 ** ((epoch - 1) // t.lr_halve_every)
+    return t.lr_decoder * f, t.lr_codes * f
+
+
+def _batch(pos: list[torch.Tensor], neg: list[torch.Tensor], scenes: torch.Tensor, per_scene: int,
+           gen: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    """Half positive, half negative samples of each scene, with replacement (DeepSDF):
+    (rows [B * S, 4], scene index [B * S])."""
+    half = per_scene // 2
+    rows = []
+    for s in scenes.tolist():
+        for part in (pos[s], neg[s]):
+            src = part if len(part) else (pos[s] if len(pos[s]) else neg[s])
+            rows.append(src[torch.randint(len(src), (half,), generator=gen)])
+    return torch.cat(rows), scenes.repeat_interleave(2 * half)
+
+
+def clamped_l1(pred: torch.Tensor, target: torch.Tensor, clamp: float) -> torch.Tensor:
+    """DeepSDF's loss, mean |clamp(pred) - clamp(target)| over pred, target [P].
+
+    The value is DeepSDF's; the prediction's clamp passes the gradient straight through,
+    because a plain clamp has none where the prediction is outside the band and the target
+    inside it, and a fresh small decoder can start with every output there (the tiny
+    preset's sit at ~0.16) and never move."""
+    p = pred + (pred.clamp(-clamp, clamp) - pred).detach()
+    return (p - target.clamp(-clamp, clamp)).abs().mean()
+
+
+def _specs_extras(p: PriorConfig) -> dict:
+    t = p.training
+    return {
+        "Description": f"dist-recon prior '{p.name}' ({p.source.category})",
+        "TrainSplit": "split.json",
+        "NumEpochs": t.epochs,
+        "SnapshotFrequency": t.checkpoint_every,
+        "LearningRateSchedule": [
+            {"Type": "Step", "Initial": t.lr_decoder, "Interval": t.lr_halve_every, "Factor": 0.5},
+            {"Type": "Step", "Initial": t.lr_codes, "Interval": t.lr_halve_every, "Factor": 0.5}],
+        "SamplesPerScene": t.samples_per_scene,
+        "ScenesPerBatch": t.scenes_per_batch,
+        "ClampingDistance": t.clamp,
+        "CodeRegularization": True,
+        "CodeRegularizationLambda": t.code_reg,
+        "CodeBound": t.code_max_norm,
+        "CodeInitStdDev": t.code_init_std,
+    }
+
+
+def _save(out: Path, dec: dc.Decoder, codes: torch.Tensor, opt, epoch: int, seconds: float,
+          keep: int) -> None:
+    dec.save(out, codes=codes, epoch=epoch)
+    (out / "OptimizerParameters").mkdir(exist_ok=True)
+    tmp = out / "OptimizerParameters" / "latest.tmp"
+    torch.save({"epoch": epoch, "optimizer_state_dict": opt.state_dict(), "train_seconds": seconds}, tmp)
+    tmp.replace(out / "OptimizerParameters" / "latest.pth")
+    for sub in ("ModelParameters", "LatentCodes"):
+        shutil.copyfile(out / sub / "latest.pth", out / sub / f"{epoch}.pth")
+        snaps = sorted((int(p.stem) for p in (out / sub).glob("*.pth") if p.stem.isdigit()))
+        for e in snaps[: max(0, len(snaps) - keep)]:
+            (out / sub / f"{e}.pth").unlink()
+
+
+@dataclass
+class TrainResult:
+    out: Path
+    epoch: int  # epochs completed
+    start_epoch: int  # first epoch this call ran (1 + the resumed epoch)
+    losses: list[float]  # mean loss of each epoch this call ran
+    train_seconds: float  # total, over all resumed parts
+
+
+def train(cfg: DictConfig | TrainApp, progress: Progress | None = None) -> TrainResult:
+    """Train (or resume) the prior ``cfg.prior`` into ``cfg.out``; returns what it did."""
+    app: TrainApp = OmegaConf.to_object(cfg) if isinstance(cfg, DictConfig) else cfg
+    p, t = app.prior, app.prior.training
+    out = Path(app.out)
+    out.mkdir(parents=True, exist_ok=True)
+    if t.threads:
+        torch.set_num_threads(int(t.threads))
+    progress = progress or (lambda *a, **k: None)
+
+    split = resolve_sources(p.source)
+    names = [s.name for s in split.train]
+    samp = p.samples.sampling()
+    pos, neg = [], []
+    for i, shape in enumerate(split.train):
+        a, b = sdf_samples.load(sdf_samples.cached(shape, samp, Path(app.cache).expanduser()))
+        pos.append(torch.from_numpy(a))
+        neg.append(torch.from_numpy(b))
+        progress("samples", i + 1, len(split.train))
+
+    spec = p.decoder.spec()
+    torch.manual_seed(t.seed)
+    dec = dc.Decoder(spec)
+    L = spec.code_size
+    emb = torch.nn.Embedding(len(names), L, max_norm=t.code_max_norm)
+    torch.nn.init.normal_(emb.weight, 0.0, t.code_init_std / L ** 0.5)
+    opt = torch.optim.Adam([{"params": dec.parameters(), "lr": t.lr_decoder},
+                            {"params": emb.parameters(), "lr": t.lr_codes}])
+
+    start, seconds = 0, 0.0
+    latest = out / "ModelParameters" / "latest.pth"
+    if app.resume and latest.exists():
+        saved = json.loads((out / "split.json").read_text())["train"]
+        if saved != names:
+            raise ValueError(f"{out} was trained on other shapes; use another out or resume=false")
+        prev = dc.Decoder.load(out)
+        if prev.spec != spec:
+            raise ValueError(f"{out} holds another architecture; use another out or resume=false")
+        dec.load_state_dict(prev.state_dict())
+        emb.weight.data.copy_(prev.codes)
+        state = torch.load(out / "OptimizerParameters" / "latest.pth", weights_only=True)
+        opt.load_state_dict(state["optimizer_state_dict"])
+        start, seconds = int(state["epoch"]), float(state["train_seconds"])
+    else:
+        for stale in ("ModelParameters", "LatentCodes", "OptimizerParameters"):
+            shutil.rmtree(out / stale, ignore_errors=True)
+        (out / "log.csv").unlink(missing_ok=True)
+        (out / "specs.json").unlink(missing_ok=True)
+    (out / "specs.json").write_text(json.dumps({**_specs_extras(p), **spec.to_specs()}, indent=2))
+    (out / "split.json").write_text(json.dumps({
+        "category": p.source.category, "train": names,
+        "validation": [s.name for s in split.validation], "test": [s.name for s in split.test]}, indent=2))
+    (out / "config.yaml").write_text(OmegaConf.to_yaml(OmegaConf.structured(app)))
+
+    use_bf16 = _use_bf16(t.bf16)
+    log_new = not (out / "log.csv").exists()
+    losses: list[float] = []
+    epoch = start
+    n_batches = -(-len(names) // t.scenes_per_batch)
+    with open(out / "log.csv", "a", newline="") as logf:
+        log = csv.writer(logf)
+        if log_new:
+            log.writerow(LOG_COLUMNS)
+        dec.train()
+        try:
+            for epoch in range(start + 1, t.epochs + 1):
+                if t.max_minutes is not None and seconds >= 60 * t.max_minutes:
+                    epoch -= 1
+                    break
+                t0 = time.perf_counter()
+                lr_d, lr_c = _lrs(t, epoch)
+                opt.param_groups[0]["lr"], opt.param_groups[1]["lr"] = lr_d, lr_c
+                gen = torch.Generator().manual_seed(t.seed * 1_000_003 + epoch)
+                torch.manual_seed(t.seed * 1_000_003 + epoch)  # dropout masks
+                reg_w = t.code_reg * min(1.0, epoch / t.code_reg_ramp)
+                tot = np.zeros(3)
+                for scenes in torch.randperm(len(names), generator=gen).split(t.scenes_per_batch):
+                    rows, idx = _batch(pos, neg, scenes, t.samples_per_scene, gen)
+                    z = emb(idx)  # [B * S, L]
+                    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=use_bf16):
+                        pred = dec(torch.cat([z, rows[:, :3]], 1))[:, 0]
+                    sdf_loss = clamped_l1(pred.float(), rows[:, 3], t.clamp)
+                    reg = reg_w * z.norm(dim=1).mean()
+                    loss = sdf_loss + reg
+                    opt.zero_grad(set_to_none=True)
+                    loss.backward()
+                    opt.step()
+                    tot += [loss.item(), sdf_loss.item(), reg.item()]
+                tot /= n_batches
+                dt = time.perf_counter() - t0
+                seconds += dt
+                losses.append(float(tot[0]))
+                log.writerow([epoch, *(f"{v:.6g}" for v in tot), f"{lr_d:.3g}", f"{lr_c:.3g}",
+                              f"{dt:.3f}", f"{seconds:.1f}"])
+                logf.flush()
+                if epoch % t.checkpoint_every == 0 or epoch == t.epochs:
+                    _save(out, dec, emb.weight.detach(), opt, epoch, seconds, t.keep_snapshots)
+                progress("train", epoch, t.epochs, loss=float(tot[0]))
+        except KeyboardInterrupt:
+            epoch -= 1  # the interrupted epoch is incomplete: save the last whole one
+            if losses:
+                _save(out, dec, emb.weight.detach(), opt, epoch, seconds, t.keep_snapshots)
+            raise
+    if epoch > start and not (out / "ModelParameters" / f"{epoch}.pth").exists():
+        _save(out, dec, emb.weight.detach(), opt, epoch, seconds, t.keep_snapshots)
+    return TrainResult(out, epoch, start + 1, losses, seconds)
+
+
+# -- CLI --------------------------------------------------------------------------------------
+
+def _run(cfg: DictConfig) -> None:
+    from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    console = Console()
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
+                  TimeElapsedColumn(), TextColumn("{task.fields[info]}"), console=console) as bar:
+        tasks: dict[str, int] = {}
+
+        def progress(stage, done, total, **info):
+            if stage not in tasks:
+                tasks[stage] = bar.add_task(stage, total=total, info="")
+            text = f"loss {info['loss']:.5f}" if "loss" in info else ""
+            bar.update(tasks[stage], completed=done, info=text)
+
+        res = train(cfg, progress)
+    console.print(f"{res.out}: epoch {res.epoch} (ran {res.start_epoch}..{res.epoch}), "
+                  f"{res.train_seconds / 60:.1f} min trained")
+
+
+def main() -> None:
+    import hydra
+
+    hydra.main(version_base=None, config_path=str(CONFIG_DIR), config_name="train")(_run)()
+
+
+if __name__ == "__main__":
+    main()

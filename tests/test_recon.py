@@ -1,0 +1,173 @@
+"""dist-recon end to end on a small simulated scene, bad input, and resuming a killed run."""
+import json
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from test_renderer import _fitted_small_decoder
+
+BIN = Path(sys.executable).parent
+FAST = ["optim.iters=6", "optim.image_side=48", "align.headings=2", "align.views=3", "export.resolution=48",
+        "export.overlays=1", "ingest.max_frames=8", "evaluate.n_points=3000"]
+
+
+def _cli(*args, timeout=300):
+    return subprocess.run([str(BIN / "dist-recon"), *map(str, args)], capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    """A small handheld scene with its true cameras given (no COLMAP), and a tiny sphere prior."""
+    root = tmp_path_factory.mktemp("recon")
+    out = root / "scene"
+    r = subprocess.run([str(BIN / "dist-sim"), "scene=handheld", f"out={out}", "shape.analytic=armchair", "scene.cameras=given",
+                        "scene.trajectory.frames=8", "scene.intrinsics.width=160", "scene.intrinsics.height=120",
+                        "scene.intrinsics.fx=140.0"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    dec, code = _fitted_small_decoder()
+    dec.save(root / "prior", codes=code[None])
+    return out, root / "prior"
+
+
+def _copy(scene_dir, dst):
+    shutil.copytree(scene_dir, dst)
+    return dst
+
+
+def test_end_to_end_report_and_rerun_skips(scene, tmp_path):
+    src, prior = scene
+    work = tmp_path / "work"
+    r = _cli(src, f"prior_dir={prior}", f"workdir={work}", *FAST)
+    assert r.returncode == 0, r.stderr[-2000:]
+    rep = json.loads((work / "report.json").read_text())
+    for k in ("chamfer_x1000", "stages", "settings", "frames_used", "poses_source"):
+        assert k in rep
+    assert rep["poses_source"] == "given" and rep["frames_used"] == 8
+    assert rep["chamfer_x1000"] is not None and np.isfinite(rep["chamfer_x1000"])
+    assert all("seconds" in v for v in rep["stages"].values())
+    for f in ("mesh.ply", "mesh_canonical.ply", "report.md", "optim/log.csv", "init.json"):
+        assert (work / f).exists(), f
+    assert "Chamfer x1000" in r.stderr and "mesh.ply" in r.stderr
+    init = json.loads((work / "init.json").read_text())
+    assert len(init["hypotheses"]) == 2
+    r2 = _cli(src, f"prior_dir={prior}", f"workdir={work}", *FAST)
+    assert r2.returncode == 0
+    rep2 = json.loads((work / "report.json").read_text())
+    assert all(v["skipped"] for v in rep2["stages"].values())
+
+
+def test_alignment_finds_the_object(scene, tmp_path):
+    """The visual hull's centre and size match the truth (given cameras share gt's world)."""
+    src, prior = scene
+    work = tmp_path / "w"
+    assert _cli(src, f"prior_dir={prior}", f"workdir={work}", "only=ingest").returncode == 0
+    for st in ("poses", "observe", "align"):
+        assert _cli(src, f"prior_dir={prior}", f"workdir={work}", f"only={st}", *FAST).returncode == 0
+    init = json.loads((work / "init.json").read_text())["sim3"]
+    gt = json.loads((src / "gt" / "sim3.json").read_text())
+    assert np.linalg.norm(np.array(init["t"]) - np.array(gt["t"])) < 0.15 * gt["scale"]
+    assert abs(init["scale"] / gt["scale"] - 1) < 0.25
+
+
+def _expect_error(args, needle):
+    r = _cli(*args)
+    assert r.returncode == 2, (r.returncode, r.stderr[-1500:])
+    lines = [ln for ln in r.stderr.strip().splitlines() if ln.strip()]
+    assert len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
+    assert needle in lines[0], lines[0]
+
+
+def test_bad_input_gets_one_line_and_exit_code_2(scene, tmp_path):
+    src, prior = scene
+    P = f"prior_dir={prior}"
+    _expect_error([tmp_path / "nope", P], "no such directory")
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    _expect_error([empty, P, f"workdir={tmp_path / 'w0'}"], "no video file")
+    (empty / "images").mkdir()
+    _expect_error([empty, P, f"workdir={tmp_path / 'w1'}"], "no .png or .jpg frames")
+    bad_video = tmp_path / "badvideo"
+    bad_video.mkdir()
+    (bad_video / "clip.mp4").write_bytes(b"not a video at all")
+    _expect_error([bad_video, P, f"workdir={tmp_path / 'w2'}"], "clip.mp4")
+
+    mixed = _copy(src, tmp_path / "mixed")
+    img = cv2.imread(str(mixed / "images" / "000003.png"))
+    cv2.imwrite(str(mixed / "images" / "000003.png"), cv2.resize(img, (80, 60)))
+    _expect_error([mixed, P, f"workdir={tmp_path / 'w3'}"], "mixed sizes")
+
+    fewer = _copy(src, tmp_path / "fewer")
+    (fewer / "masks" / "000004.png").unlink()
+    _expect_error([fewer, P, f"workdir={tmp_path / 'w4'}"], "none for frame '000004'")
+
+    small_mask = _copy(src, tmp_path / "smallmask")
+    cv2.imwrite(str(small_mask / "masks" / "000002.png"), np.zeros((10, 10), np.uint8))
+    _expect_error([small_mask, P, f"workdir={tmp_path / 'w5'}"], "mask is 10x10")
+
+    for name, arr, needle in [("dtype", np.zeros((120, 160), np.uint8), "16-bit"),
+                              ("neg", -np.ones((120, 160), np.float32), "negative depth"),
+                              ("nan", np.full((120, 160), np.nan, np.float32), "NaN everywhere")]:
+        d = _copy(src, tmp_path / f"depth_{name}")
+        (d / "depth").mkdir(exist_ok=True)
+        for i in range(8):
+            f = d / "depth" / f"{i:06d}"
+            if arr.dtype == np.uint8:
+                cv2.imwrite(str(f) + ".png", arr)
+            else:
+                np.save(str(f) + ".npy", arr)
+        _expect_error([d, P, f"workdir={tmp_path / ('wd' + name)}"], needle)
+
+    malformed = _copy(src, tmp_path / "malformed")
+    (malformed / "cameras.json").write_text("{not json")
+    _expect_error([malformed, P, f"workdir={tmp_path / 'w6'}"], "malformed JSON")
+    unknown = _copy(src, tmp_path / "unknownframe")
+    doc = json.loads((unknown / "cameras.json").read_text())
+    doc["frames"][0]["name"] = "999999"
+    (unknown / "cameras.json").write_text(json.dumps(doc))
+    _expect_error([unknown, P, f"workdir={tmp_path / 'w7'}"], "'999999'")
+
+    _expect_error([src, "prior_dir=no-such-prior", f"workdir={tmp_path / 'w8'}"], "unknown prior")
+
+
+def test_colmap_registering_too_few_frames_is_a_clear_error(tmp_path):
+    flat = tmp_path / "flat"
+    (flat / "images").mkdir(parents=True)
+    (flat / "masks").mkdir()
+    for i in range(4):
+        cv2.imwrite(str(flat / "images" / f"{i:06d}.png"), np.full((60, 80, 3), 128, np.uint8))
+        cv2.imwrite(str(flat / "masks" / f"{i:06d}.png"), np.full((60, 80), 255, np.uint8))
+    (flat / "cameras.json").write_text(json.dumps({"width": 80, "height": 60, "K": [70, 70, 40, 30]}))
+    _expect_error([flat, f"workdir={tmp_path / 'w'}", "ingest.blur_reject=false"], "COLMAP")
+
+
+def test_killed_optimize_resumes_to_the_same_result(scene, tmp_path):
+    src, prior = scene
+    args = [src, f"prior_dir={prior}", *FAST, "optim.iters=30", "optim.ckpt_every=3"]
+    ref = tmp_path / "ref"
+    assert _cli(*args, f"workdir={ref}").returncode == 0
+    work = tmp_path / "killed"
+    proc = subprocess.Popen([str(BIN / "dist-recon"), *map(str, args), f"workdir={work}"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    ckpt = work / "optim" / "ckpt.pt"
+    t0 = time.time()
+    while time.time() - t0 < 240:
+        if ckpt.exists() and torch.load(ckpt, weights_only=False)["it"] >= 6:
+            break
+        time.sleep(0.2)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    it_at_kill = torch.load(ckpt, weights_only=False)["it"]
+    assert 6 <= it_at_kill < 30 and not (work / "optimize.done.json").exists()
+    assert _cli(*args, f"workdir={work}").returncode == 0
+    a = json.loads((ref / "optim" / "result.json").read_text())
+    b = json.loads((work / "optim" / "result.json").read_text())
+    np.testing.assert_allclose(a["code"], b["code"], rtol=0, atol=1e-6)
+    np.testing.assert_allclose(a["sim3"]["t"], b["sim3"]["t"], rtol=0, atol=1e-6)
