@@ -29,7 +29,12 @@ bench: setup
 	$(VENV)/bin/dist-bench renderer --out bench_out
 
 demo: setup
-	@echo "make demo arrives with the pipeline (issue: dist-recon video_dir/); nothing to run yet."
+	@if [ -f models/chair/specs.json ]; then \
+		$(VENV)/bin/dist-recon examples/demo; \
+	else \
+		echo "make demo: the pipeline is here but the shipped chair prior (models/chair) is not yet;"; \
+		echo "  with your own prior: $(VENV)/bin/dist-recon examples/demo prior_dir=<folder in DeepSDF layout>"; \
+	fi
 
 clean:
 	rm -rf $(VENV) bench_out .pytest_cache
