@@ -12,7 +12,8 @@ squared distances, mean per direction, summed; 30,000 points a side, canonical f
   8000 samples a step, clamped L1 + 1e-4 mean(z^2));
 - ``validation``: the held-out real meshes, the same way (ground truth: their visible faces);
 - ``train``: training shapes with their learned codes (no fitting);
-- ``mean shape``: code 0 against the held-out procedural shapes, the yardstick.
+- ``mean shape``: code 0 against the held-out procedural shapes (and the validation meshes),
+  the yardstick.
 
 Writes ``report.md``, ``report.json`` and ``grid.png`` (held-out ground truth beside its
 reconstruction) into the prior's folder (or ``--out``), plus the seconds to render one
@@ -36,7 +37,7 @@ import dist_core as dc
 from dist_core.decoder import bf16_supported
 
 from . import sdf_samples
-from .train import EvalConfig, TrainApp, clamped_l1, resolve_sources
+from .train import EvalConfig, TrainApp, clamped_l1, resolve_sources, use_bf16
 
 
 def reconstruct(dec: dc.Decoder, pos: np.ndarray, neg: np.ndarray, cfg: EvalConfig,
@@ -52,13 +53,15 @@ def reconstruct(dec: dc.Decoder, pos: np.ndarray, neg: np.ndarray, cfg: EvalConf
     opt = torch.optim.Adam([code], lr=cfg.lr)
     field = dec.bind(code)
     half = cfg.samples_per_iter // 2
+    bf16 = use_bf16(cfg.bf16)
     losses = []
     for it in range(cfg.iters):
         if it == cfg.iters // 2:
             opt.param_groups[0]["lr"] = cfg.lr * 0.1
         parts = [t[torch.randint(len(t), (half,), generator=gen)] for t in (pos_t, neg_t) if len(t)]
         rows = torch.cat(parts)
-        pred = field(rows[:, :3])
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16 and it < cfg.iters - cfg.fp32_iters):
+            pred = field(rows[:, :3]).float()
         loss = clamped_l1(pred, rows[:, 3], clamp) + cfg.code_reg * code.pow(2).mean()
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -157,7 +160,8 @@ def evaluate(prior: str | Path, cfg: EvalConfig | None = None, cache: str | Path
     missing = [m.folder for m in p.source.meshes if not Path(m.folder).is_dir()]
     split = resolve_sources(p.source, with_meshes=not missing)
     samp = sdf_samples.SamplingConfig(n=cfg.samples, seed=1)  # not the training draw
-    sets: dict[str, list[Item]] = {"test": [], "validation": [], "train": [], "mean shape": []}
+    sets: dict[str, list[Item]] = {"test": [], "validation": [], "train": [], "mean shape": [],
+                                   "mean shape (validation)": []}
     jobs = ([("test", s) for s in split.test[: cfg.n_test]] + [("validation", s) for s in split.validation])
     train_pick = list(range(len(names)))[:: max(1, len(names) // max(1, cfg.n_train))][: cfg.n_train]
     total = len(jobs) + len(train_pick)
@@ -172,9 +176,9 @@ def evaluate(prior: str | Path, cfg: EvalConfig | None = None, cache: str | Path
         rec = decoder_mesh(dec, code, cfg.resolution)
         gt_mesh = shape.mesh(cfg.resolution)
         sets[role].append(Item(shape.name, _chamfer(gt_pts, rec, cfg.chamfer_points), gt_mesh, rec))
-        if role == "test":
-            sets["mean shape"].append(Item(shape.name, _chamfer(gt_pts, mean_mesh, cfg.chamfer_points),
-                                           gt_mesh, mean_mesh))
+        mean_role = "mean shape" if role == "test" else "mean shape (validation)"
+        sets[mean_role].append(Item(shape.name, _chamfer(gt_pts, mean_mesh, cfg.chamfer_points),
+                                    gt_mesh, mean_mesh))
         progress("evaluate", k + 1, total)
     for j, i in enumerate(train_pick):
         shape = split.train[i] if i < len(split.train) and split.train[i].name == names[i] else None
@@ -190,6 +194,9 @@ def evaluate(prior: str | Path, cfg: EvalConfig | None = None, cache: str | Path
         "prior": str(root), "category": p.source.category,
         "decoder": dec.spec.to_specs(), "parameters": sum(x.numel() for x in dec.parameters()),
         "files_mb": round(sum(f.stat().st_size for f in root.rglob("*.pth")) / 2**20, 2),
+        # What a shipped prior needs: the network and its codes, not snapshots or Adam state.
+        "shipped_mb": round(sum((root / f).stat().st_size for f in (
+            "specs.json", "ModelParameters/latest.pth", "LatentCodes/latest.pth")) / 2**20, 2),
         "epochs": dec.epoch, "train_minutes": log.get("train_minutes"),
         "render_seconds_128_dist": round(render_seconds(dec, code0), 3),
         "fit_seconds_per_shape": round(float(np.mean(fit_seconds)), 2) if fit_seconds else None,
@@ -221,7 +228,8 @@ def _markdown(r: dict) -> str:
         f"# Prior `{r['category']}`: quality report",
         "",
         f"Decoder {len(net['dims'])}x{net['dims'][0]}, code {r['decoder']['CodeLength']}, "
-        f"{r['parameters']:,} parameters, checkpoint files {r['files_mb']} MB; "
+        f"{r['parameters']:,} parameters, {r['shipped_mb']} MB shipped (specs, latest parameters "
+        f"and codes; {r['files_mb']} MB with snapshots and optimizer state); "
         f"{r['epochs']} epochs in {r['train_minutes']} min of training; "
         f"one 128x128 frame with the `dist` preset: {r['render_seconds_128_dist']} s.",
         "",
@@ -264,14 +272,14 @@ def _grid(items: list[Item], path: Path) -> None:
 
 def compare(reports: list[dict]) -> str:
     """A Markdown table of what accuracy costs in time, one row per evaluated prior."""
-    lines = ["| decoder | code | parameters | MB | epochs | train min | render 128px s | "
+    lines = ["| decoder | code | parameters | shipped MB | epochs | train min | render 128px s | "
              "held-out median | held-out mean | mean-shape median |", "|---" * 10 + "|"]
     fmt = lambda v: "n/a" if v is None else f"{v:.3f}"  # noqa: E731
     for r in reports:
         dims = r["decoder"]["NetworkSpecs"]["dims"]
         c = r["chamfer_x1000"]
         lines.append(f"| {len(dims)}x{dims[0]} | {r['decoder']['CodeLength']} | {r['parameters']:,} | "
-                     f"{r['files_mb']} | {r['epochs']} | {r['train_minutes']} | {r['render_seconds_128_dist']} | "
+                     f"{r['shipped_mb']} | {r['epochs']} | {r['train_minutes']} | {r['render_seconds_128_dist']} | "
                      f"{fmt(c['test']['median'])} | {fmt(c['test']['mean'])} | {fmt(c['mean shape']['median'])} |")
     return "\n".join(lines)
 

@@ -143,33 +143,28 @@ def visibility_agreement(shape, n: int = 8000, seed: int = 0, rays: int = 64,
 
 
 def _check_signs(args) -> None:
-    from rich.console import Console
-    from rich.table import Table
-
+    """Prints the agreement table as Markdown (for the README)."""
     from pipeline.shapes import procedural
     from pipeline.shapes.meshes import list_meshes, load_shape
 
-    console = Console()
-    t = Table(title="winding-number sign agreement, near-surface samples")
-    for c in ("shape", "reference", "agree", "agree (decisive)", "decisive share"):
-        t.add_column(c)
+    print("| shape | reference | agree | agree (decisive votes) | decisive share |")
+    print("|---|---|---|---|---|")
     for cat in procedural.CATEGORIES:
         v, f = procedural.make(cat, 0).mesh(128)
-        t.add_row(f"{cat}-00000 mesh, 10% faces removed", "closed mesh (exact)",
-                  f"{holed_agreement(v, f, n=args.n):.4f}", "", "")
+        print(f"| {cat}-00000, 10% of faces removed | closed mesh (exact) | "
+              f"{holed_agreement(v, f, n=args.n):.4f} | | |")
     rows = []
     for folder in args.real:
         for path in list_meshes(folder):
             r = visibility_agreement(load_shape(path, "real"), n=args.n)
             rows.append(r)
-            t.add_row(f"{Path(folder).name}/{path.stem}", "visibility vote",
-                      f"{r['agree']:.4f}", f"{r['agree_decisive']:.4f}", f"{r['decisive']:.3f}")
+            print(f"| {Path(folder).name}/{path.stem} | visibility vote | {r['agree']:.4f} | "
+                  f"{r['agree_decisive']:.4f} | {r['decisive']:.3f} |")
     if rows:
         m = {k: np.mean([r[k] for r in rows]) for k in rows[0]}
         md = np.median([r["agree"] for r in rows])
-        t.add_row("real meshes: mean (median)", "visibility vote", f"{m['agree']:.4f} ({md:.4f})",
-                  f"{m['agree_decisive']:.4f}", f"{m['decisive']:.3f}")
-    console.print(t)
+        print(f"| {len(rows)} real meshes: mean (median) | visibility vote | {m['agree']:.4f} ({md:.4f}) | "
+              f"{m['agree_decisive']:.4f} | {m['decisive']:.3f} |")
 
 
 def main(argv: list[str] | None = None) -> None:

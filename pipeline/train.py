@@ -1,11 +1,14 @@
 """`dist-train`: DeepSDF auto-decoder training of a category prior (Hydra app).
 
     dist-train prior=chair out=models/chair                 # the committed config
-    dist-train prior=sofa out=runs/sofa training.epochs=50 samples.n=20000
-    dist-train prior=chair out=runs/c prior.source.procedural=false   # mesh folders only
+    dist-train prior=sofa out=runs/sofa prior.training.epochs=50 prior.samples.n=20000
+    dist-train prior=chair out=runs/c prior.source.procedural=false   # its mesh folders only
+    dist-train prior=chair out=runs/mine prior.source.procedural=false \
+        'prior.source.meshes=[{folder: my/meshes, validation: [a, b]}]'   # any mesh folder
 
-Rerunning with the same ``out`` resumes from ``ModelParameters/latest.pth`` (``resume=false``
-starts over). Output, in DeepSDF's experiment layout so ``dist_core.Decoder.load(out)`` reads
+Rerunning with the same ``out`` resumes from ``ModelParameters/latest.pth``, the last
+checkpoint (``resume=false`` starts over); epochs after it, from a run that was killed,
+are run again and their log rows replaced. Output, in DeepSDF's experiment layout so ``dist_core.Decoder.load(out)`` reads
 it like an official checkpoint:
 
     out/specs.json                      network (CodeLength, NetworkSpecs) + training specs
@@ -18,11 +21,12 @@ it like an official checkpoint:
 
 Training follows DeepSDF (REFERENCE.md), scaled to CPU-sized data: per batch
 ``scenes_per_batch`` shapes x ``samples_per_scene`` samples (half sdf > 0, half <= 0);
-L1 between the prediction and the target, both clamped to +-clamp; code regulariser
-``code_reg * min(1, epoch / code_reg_ramp) * mean ||z||`` (``clamped_l1`` says how its
-gradient differs); codes an embedding with max norm
+L1 between the prediction and the target, both clamped to +-clamp (``clamped_l1``: same
+value, a gradient that does not vanish outside the band); code regulariser
+``code_reg * min(1, epoch / code_reg_ramp) * mean ||z||``; codes an embedding with max norm
 ``code_max_norm`` initialised N(0, (code_init_std / sqrt(L))^2); Adam with the decoder and
-the codes as two parameter groups, both rates halved every ``lr_halve_every`` epochs.
+the codes as two parameter groups, both rates halved every ``lr_halve_every`` epochs;
+optional bf16 autocast of the decoder (``training.bf16``).
 Batches are drawn from a generator seeded by (seed, epoch), so a resumed run draws what the
 uninterrupted one would have.
 """
@@ -127,6 +131,8 @@ class EvalConfig:
     iters: int = 800  # DeepSDF's reconstruction: 800 Adam steps, lr x0.1 at half
     lr: float = 5e-3
     samples_per_iter: int = 8000
+    bf16: str = "auto"  # the fit's decoder passes in bf16 autocast (auto: where fast)
+    fp32_iters: int = 80  # ... except the last ones, which refine the code in float32
     code_init_std: float = 0.01
     code_reg: float = 1e-4
     samples: int = 100000  # dense SDF samples of each evaluated shape
@@ -201,7 +207,7 @@ def resolve_sources(src: SourceConfig, with_meshes: bool = True) -> Split:
 Progress = Callable[..., None]  # progress(stage, completed, total, **info)
 
 
-def _use_bf16(mode: str) -> bool:
+def use_bf16(mode: str) -> bool:
     mode = str(mode).lower()
     if mode in ("auto",):
         return bf16_supported("cpu")
@@ -209,7 +215,7 @@ def _use_bf16(mode: str) -> bool:
         return True
     if mode in ("off", "false"):
         return False
-    raise ValueError(f"training.bf16 must be auto, on or off, got {mode!r}")
+    raise ValueError(f"bf16 must be auto, on or off, got {mode!r}")
 
 
 def _lrs(t: TrainingConfig, epoch: int) -> tuple[float, float]:
@@ -338,55 +344,49 @@ def train(cfg: DictConfig | TrainApp, progress: Progress | None = None) -> Train
         "validation": [s.name for s in split.validation], "test": [s.name for s in split.test]}, indent=2))
     (out / "config.yaml").write_text(OmegaConf.to_yaml(OmegaConf.structured(app)))
 
-    use_bf16 = _use_bf16(t.bf16)
-    log_new = not (out / "log.csv").exists()
+    bf16 = use_bf16(t.bf16)
+    old_rows = (out / "log.csv").read_text().splitlines()[1:] if start else []
     losses: list[float] = []
     epoch = start
     n_batches = -(-len(names) // t.scenes_per_batch)
-    with open(out / "log.csv", "a", newline="") as logf:
+    with open(out / "log.csv", "w", newline="") as logf:
         log = csv.writer(logf)
-        if log_new:
-            log.writerow(LOG_COLUMNS)
+        log.writerow(LOG_COLUMNS)
+        logf.writelines(r + "\n" for r in old_rows if int(r.split(",")[0]) <= start)
         dec.train()
-        try:
-            for epoch in range(start + 1, t.epochs + 1):
-                if t.max_minutes is not None and seconds >= 60 * t.max_minutes:
-                    epoch -= 1
-                    break
-                t0 = time.perf_counter()
-                lr_d, lr_c = _lrs(t, epoch)
-                opt.param_groups[0]["lr"], opt.param_groups[1]["lr"] = lr_d, lr_c
-                gen = torch.Generator().manual_seed(t.seed * 1_000_003 + epoch)
-                torch.manual_seed(t.seed * 1_000_003 + epoch)  # dropout masks
-                reg_w = t.code_reg * min(1.0, epoch / t.code_reg_ramp)
-                tot = np.zeros(3)
-                for scenes in torch.randperm(len(names), generator=gen).split(t.scenes_per_batch):
-                    rows, idx = _batch(pos, neg, scenes, t.samples_per_scene, gen)
-                    z = emb(idx)  # [B * S, L]
-                    with torch.autocast("cpu", dtype=torch.bfloat16, enabled=use_bf16):
-                        pred = dec(torch.cat([z, rows[:, :3]], 1))[:, 0]
-                    sdf_loss = clamped_l1(pred.float(), rows[:, 3], t.clamp)
-                    reg = reg_w * z.norm(dim=1).mean()
-                    loss = sdf_loss + reg
-                    opt.zero_grad(set_to_none=True)
-                    loss.backward()
-                    opt.step()
-                    tot += [loss.item(), sdf_loss.item(), reg.item()]
-                tot /= n_batches
-                dt = time.perf_counter() - t0
-                seconds += dt
-                losses.append(float(tot[0]))
-                log.writerow([epoch, *(f"{v:.6g}" for v in tot), f"{lr_d:.3g}", f"{lr_c:.3g}",
-                              f"{dt:.3f}", f"{seconds:.1f}"])
-                logf.flush()
-                if epoch % t.checkpoint_every == 0 or epoch == t.epochs:
-                    _save(out, dec, emb.weight.detach(), opt, epoch, seconds, t.keep_snapshots)
-                progress("train", epoch, t.epochs, loss=float(tot[0]))
-        except KeyboardInterrupt:
-            epoch -= 1  # the interrupted epoch is incomplete: save the last whole one
-            if losses:
+        for epoch in range(start + 1, t.epochs + 1):
+            if t.max_minutes is not None and seconds >= 60 * t.max_minutes:
+                epoch -= 1
+                break
+            t0 = time.perf_counter()
+            lr_d, lr_c = _lrs(t, epoch)
+            opt.param_groups[0]["lr"], opt.param_groups[1]["lr"] = lr_d, lr_c
+            gen = torch.Generator().manual_seed(t.seed * 1_000_003 + epoch)
+            torch.manual_seed(t.seed * 1_000_003 + epoch)  # dropout masks
+            reg_w = t.code_reg * min(1.0, epoch / t.code_reg_ramp)
+            tot = np.zeros(3)
+            for scenes in torch.randperm(len(names), generator=gen).split(t.scenes_per_batch):
+                rows, idx = _batch(pos, neg, scenes, t.samples_per_scene, gen)
+                z = emb(idx)  # [B * S, L]
+                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                    pred = dec(torch.cat([z, rows[:, :3]], 1))[:, 0]
+                sdf_loss = clamped_l1(pred.float(), rows[:, 3], t.clamp)
+                reg = reg_w * z.norm(dim=1).mean()
+                loss = sdf_loss + reg
+                opt.zero_grad(set_to_none=True)
+                loss.backward()
+                opt.step()
+                tot += [loss.item(), sdf_loss.item(), reg.item()]
+            tot /= n_batches
+            dt = time.perf_counter() - t0
+            seconds += dt
+            losses.append(float(tot[0]))
+            log.writerow([epoch, *(f"{v:.6g}" for v in tot), f"{lr_d:.3g}", f"{lr_c:.3g}",
+                          f"{dt:.3f}", f"{seconds:.1f}"])
+            logf.flush()
+            if epoch % t.checkpoint_every == 0 or epoch == t.epochs:
                 _save(out, dec, emb.weight.detach(), opt, epoch, seconds, t.keep_snapshots)
-            raise
+            progress("train", epoch, t.epochs, loss=float(tot[0]))
     if epoch > start and not (out / "ModelParameters" / f"{epoch}.pth").exists():
         _save(out, dec, emb.weight.detach(), opt, epoch, seconds, t.keep_snapshots)
     return TrainResult(out, epoch, start + 1, losses, seconds)
