@@ -23,6 +23,7 @@ import dist_core as dc
 from .observe import load as load_observations
 from .poses import load_cameras
 from .prior import load_prior, prior_ref
+from .shapes.primitives import rotation_y_to
 from .stage import InputError, is_done, mark_done, settings_hash, write_json
 
 
@@ -87,17 +88,6 @@ def up_direction(cams: dc.Camera) -> np.ndarray:
         n = vt[2]
         return n if n @ cam_up > 0 else -n
     return cam_up
-
-
-def rotation_y_to(up: np.ndarray) -> np.ndarray:
-    """A rotation taking the canonical y axis to ``up``."""
-    y = np.array([0.0, 1.0, 0.0])
-    v = np.cross(y, up)
-    s, c = np.linalg.norm(v), float(y @ up)
-    if s < 1e-9:
-        return np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
-    w = v / s * math.atan2(s, c)
-    return dc.so3_exp(torch.tensor(w)).numpy()
 
 
 def silhouette_iou(field, cams: dc.Camera, masks: torch.Tensor, cfg: dc.TracerConfig) -> float:

@@ -98,7 +98,7 @@ def rotation(axis: str, degrees: float) -> np.ndarray:
     raise ValueError(f"axis must be x, y or z, got {axis!r}")
 
 
-def _frame_to(u: np.ndarray) -> np.ndarray:
+def rotation_y_to(u: np.ndarray) -> np.ndarray:
     """A rotation taking the local y axis to the unit vector ``u``."""
     y = np.array([0.0, 1.0, 0.0])
     v = np.cross(y, u)
@@ -162,7 +162,7 @@ class Parts:
         """From ball (``a``, ``r_a``) to ball (``b``, ``r_b``); a capsule when the radii match."""
         a, b = np.asarray(a, float), np.asarray(b, float)
         length = float(np.linalg.norm(b - a))
-        R = _frame_to((b - a) / length)
+        R = rotation_y_to((b - a) / length)
         self._add(RoundCone(r_a, r_b, length), R, a, np.array([[0, 0, 0], [0, length, 0.0]]),
                   np.array([r_a, r_b]))
 
