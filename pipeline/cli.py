@@ -85,9 +85,10 @@ def reconstruct(cfg: DictConfig) -> dict:
     console.print(table)
     if report:
         cd = report["chamfer_x1000"]
-        console.print(f"Chamfer x1000: {'n/a (no gt/)' if cd is None else f'{cd:.3f}'}")
-        console.print(f"mesh:   {workdir / 'mesh.ply'}")
-        console.print(f"report: {workdir / 'report.md'}")
+        # soft_wrap: paths must stay whole to be copied.
+        console.print(f"Chamfer x1000: {'n/a (no gt/)' if cd is None else f'{cd:.3f}'}", soft_wrap=True)
+        console.print(f"mesh:   {escape(str(workdir / 'mesh.ply'))}", soft_wrap=True, highlight=False)
+        console.print(f"report: {escape(str(workdir / 'report.md'))}", soft_wrap=True, highlight=False)
     return report
 
 
