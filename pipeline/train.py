@@ -48,10 +48,9 @@ from omegaconf import MISSING, DictConfig, OmegaConf
 import dist_core as dc
 from dist_core.decoder import bf16_supported
 
-from . import sdf_samples
+from . import CONFIG_DIR, sdf_samples
 from .shapes import load_shape, list_meshes, make
 
-CONFIG_DIR = Path(__file__).resolve().parents[1] / "configs"
 LOG_COLUMNS = ["epoch", "loss", "sdf_loss", "reg_loss", "lr_decoder", "lr_codes",
                "epoch_seconds", "train_seconds"]
 

@@ -15,10 +15,11 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+from .. import CONFIG_DIR
 from .effects import EffectParams
 from .errors import SimConfigError
 
-CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
+
 CAMERA_MODES = ("given", "intrinsics", "hidden")
 
 
