@@ -8,7 +8,6 @@ options live in the effects' own modules (``scene.params.<effect>``), trajectory
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, Optional
 
 from hydra.core.config_store import ConfigStore
