@@ -30,11 +30,11 @@ align:
   hull_resolution: 64
   renderer: fast
 optim:
-  iters: 150
+  iters: 100
   views_per_step: 4
-  image_side: 96
-  lr_code: 0.01
-  lr_sim: 0.003
+  image_side: 64
+  lr_code: 0.03
+  lr_sim: 0.001
   w_sil: 1.0
   w_depth: 1.0
   w_code: 0.01

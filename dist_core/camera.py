@@ -8,6 +8,7 @@ Conventions (DESIGN.md, the same as OpenCV and COLMAP):
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, replace
 
 import torch
@@ -40,7 +41,7 @@ def so3_exp(w: torch.Tensor) -> torch.Tensor:
 
 
 def so3_log(R: torch.Tensor) -> torch.Tensor:
-    """Rotation [..., 3, 3] -> axis-angle [..., 3] (inverse of so3_exp away from angle pi)."""
+    """Rotation [..., 3, 3] -> axis-angle [..., 3], the inverse of so3_exp up to angle pi."""
     v = torch.stack([R[..., 2, 1] - R[..., 1, 2], R[..., 0, 2] - R[..., 2, 0], R[..., 1, 0] - R[..., 0, 1]], -1)
     # atan2(sin, cos) stays exact at tiny angles, where acos of a clamped cosine does not.
     sin2 = (v * v).sum(-1)
@@ -48,7 +49,18 @@ def so3_log(R: torch.Tensor) -> torch.Tensor:
     a = torch.atan2(sin, (R.diagonal(dim1=-2, dim2=-1).sum(-1) - 1) / 2)
     small = a < 1e-4
     s = torch.where(small, 0.5 + a * a / 12, a / (2 * torch.where(small, torch.ones_like(sin), sin)))
-    return v * s[..., None]
+    w = v * s[..., None]
+    # Near pi the antisymmetric part vanishes; the axis is then the dominant column of
+    # (R + I) / 2 = k k^T, signed like the (small) antisymmetric part.
+    near_pi = a > math.pi - 1e-3
+    if near_pi.any():
+        B = (R + torch.eye(3, dtype=R.dtype, device=R.device)) / 2
+        j = B.diagonal(dim1=-2, dim2=-1).argmax(-1)
+        col = torch.gather(B, -1, j[..., None, None].expand(*B.shape[:-1], 1))[..., 0]
+        k = col / col.norm(dim=-1, keepdim=True).clamp_min(1e-12)
+        k = torch.where(((k * v).sum(-1, keepdim=True) < 0), -k, k)
+        w = torch.where(near_pi[..., None], k * a[..., None], w)
+    return w
 
 
 @dataclass

@@ -504,3 +504,13 @@ def test_render_depth_gradient_wrt_pose_delta_matches_finite_differences():
         e[k] = h
         fd[k] = (objective(e) - objective(-e)) / (2 * h)
     assert (g - fd).norm() / fd.norm() < 2e-2, (g, fd)
+
+
+@pytest.mark.parametrize("angle", [math.pi - 1e-2, math.pi - 1e-6, math.pi])
+def test_so3_log_near_pi(angle):
+    # The alignment stage tries headings of exactly 180 degrees.
+    for axis in (torch.tensor([0.0, 1.0, 0.0], dtype=torch.float64), torch.nn.functional.normalize(torch.tensor([0.3, -0.8, 0.5], dtype=torch.float64), dim=0)):
+        R = dc.so3_exp(axis * angle)
+        w = dc.so3_log(R)
+        assert torch.isfinite(w).all()
+        torch.testing.assert_close(dc.so3_exp(w), R, atol=1e-6, rtol=0)
