@@ -463,12 +463,7 @@ def test_render_depth_gradient_wrt_camera_translation_matches_finite_differences
         assert o.hit[m].all()
         return (o.depth[m].double() * w.double()).sum().item()
 
-    h = 1e-3
-    fd = torch.zeros(3, dtype=D)
-    for k in range(3):
-        e = torch.zeros(3)
-        e[k] = h
-        fd[k] = (objective(e) - objective(-e)) / (2 * h)
+    fd = _central_differences(objective, 3)
     assert (g - fd).norm() / fd.norm() < 2e-2, (g, fd)
     if weights == "sum":
         # x_c = R x + t: raising t_z pushes every point 1 further away, and the ray then meets the
@@ -497,13 +492,18 @@ def test_render_depth_gradient_wrt_pose_delta_matches_finite_differences():
         assert o.hit[m].all()
         return (o.depth[m].double() * w.double()).sum().item()
 
-    h = 1e-3
-    fd = torch.zeros(6, dtype=D)
-    for k in range(6):
-        e = torch.zeros(6)
+    fd = _central_differences(objective, 6)
+    assert (g - fd).norm() / fd.norm() < 2e-2, (g, fd)
+
+
+def _central_differences(objective, n: int, h: float = 1e-3) -> torch.Tensor:
+    """d objective / d e_k at 0 for k < n, by central differences (float64)."""
+    fd = torch.zeros(n, dtype=D)
+    for k in range(n):
+        e = torch.zeros(n)
         e[k] = h
         fd[k] = (objective(e) - objective(-e)) / (2 * h)
-    assert (g - fd).norm() / fd.norm() < 2e-2, (g, fd)
+    return fd
 
 
 @pytest.mark.parametrize("angle", [math.pi - 1e-2, math.pi - 1e-6, math.pi])
