@@ -267,6 +267,7 @@ class SimilarityField(Field):
         frozen = Sim3(*(p.detach() for p in self.sim.parameters()))
         return SimilarityField(inner, frozen)
 
-    def bound(self, radius: float = 1.0):
-        """The world bounding sphere of the canonical unit sphere: (radius, centre)."""
-        return float(self.sim.scale * radius), tuple(float(v) for v in self.sim.trans.detach())
+    def bounded(self, cfg, radius: float = 1.0):
+        """``cfg`` (a TracerConfig) bounded by the world image of the canonical sphere."""
+        return replace(cfg, bound_radius=float(self.sim.scale * radius),
+                       bound_center=tuple(float(v) for v in self.sim.trans.detach()))

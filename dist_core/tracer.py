@@ -26,6 +26,7 @@ from dataclasses import asdict, dataclass, field, replace
 import torch
 
 from .analytic import ray_sphere
+from .decoder import bf16_supported
 
 ACTIVE, HIT, MISS = 0, 1, 2
 
@@ -118,23 +119,8 @@ def resolve_march_dtype(cfg: TracerConfig, device: torch.device) -> torch.dtype:
     if cfg.march_dtype == "bfloat16":
         return torch.bfloat16
     if cfg.march_dtype == "auto":
-        return torch.bfloat16 if bf16_fast(device) else torch.float32
+        return torch.bfloat16 if bf16_supported(device) else torch.float32
     raise ValueError(f"march_dtype must be float32, bfloat16 or auto, got {cfg.march_dtype!r}")
-
-
-def bf16_fast(device: torch.device) -> bool:
-    """bf16 matmuls beat fp32 only with native support (AVX512-BF16/AMX on CPU, sm80+ GPUs)."""
-    device = torch.device(device)
-    if device.type == "cuda":
-        return torch.cuda.is_bf16_supported()
-    if device.type != "cpu" or "AVX512" not in torch.backends.cpu.get_cpu_capability():
-        return False
-    try:
-        with open("/proc/cpuinfo") as f:
-            flags = f.read()
-    except OSError:
-        return False
-    return "amx_bf16" in flags or "avx512_bf16" in flags
 
 
 class _Rays:

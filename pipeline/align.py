@@ -12,7 +12,6 @@ Writes ``init.json`` with the similarity, the code and every hypothesis' score.
 from __future__ import annotations
 
 import math
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +19,7 @@ import torch
 
 import dist_core as dc
 
-from .observe import load as load_observations
+from .observe import load as load_observations, masks_at
 from .poses import load_cameras
 from .prior import load_prior, prior_ref
 from .shapes.primitives import rotation_y_to
@@ -121,7 +120,7 @@ def run(cfg, workdir: Path) -> dict:
     small = small[torch.tensor(sel)]
     factor = cfg.align.image_side / max(small.size)
     small = small.scaled(factor)
-    m = torch.nn.functional.interpolate(torch.tensor(masks[sel], dtype=torch.float32)[:, None], size=small.size, mode="area")[:, 0] > 0.5
+    m = masks_at(masks[sel], small.size)
     rcfg = dc.TracerConfig.preset(cfg.align.renderer)
     hyps = []
     for k in range(cfg.align.headings):
@@ -129,9 +128,8 @@ def run(cfg, workdir: Path) -> dict:
         R = R_up @ dc.so3_exp(torch.tensor([0.0, theta, 0.0], dtype=torch.float64)).numpy()
         sim = dc.Sim3.from_matrix(scale, torch.tensor(R), torch.tensor(centre))
         wf = dc.SimilarityField(field, sim)
-        r, c = wf.bound()
         hyps.append({"heading_deg": round(math.degrees(theta), 2), "R": R.tolist(),
-                     "iou": silhouette_iou(wf, small, m, replace(rcfg, bound_radius=r, bound_center=c))})
+                     "iou": silhouette_iou(wf, small, m, wf.bounded(rcfg))})
     best = max(hyps, key=lambda h: h["iou"])
     write_json(workdir / "init.json", {
         "sim3": {"scale": scale, "R": best["R"], "t": centre.tolist()},

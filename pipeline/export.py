@@ -7,7 +7,6 @@ frame of ``cameras.json``); ``overlays/<frame>.png``: each frame with the render
 """
 from __future__ import annotations
 
-from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -54,8 +53,7 @@ def run(cfg, workdir: Path) -> dict:
     masks, _ = load_observations(workdir)
     sel = np.linspace(0, cams.B - 1, min(cams.B, cfg.export.overlays)).round().astype(int)
     wf = dc.SimilarityField(field, sim)
-    r, c = wf.bound()
-    rcfg = dc.TracerConfig.preset("fast", bound_radius=r, bound_center=c)
+    rcfg = wf.bounded(dc.TracerConfig.preset("fast"))
     (workdir / "overlays").mkdir(exist_ok=True)
     for i in sel:
         with torch.no_grad():

@@ -117,6 +117,14 @@ def run(cfg, workdir: Path) -> dict:
     return mark_done(workdir, "observe", key, summary)
 
 
+def masks_at(masks: np.ndarray, size: tuple[int, int]):
+    """Masks [N, H, W] -> bool tensor [N, *size]: a pixel is object where most of its area is."""
+    import torch
+
+    m = torch.tensor(masks, dtype=torch.float32)[:, None]
+    return torch.nn.functional.interpolate(m, size=tuple(size), mode="area")[:, 0] > 0.5
+
+
 def load(workdir: Path) -> tuple[np.ndarray | None, np.ndarray | None]:
     out = Path(workdir) / "observe"
     m, d = out / "masks.npy", out / "depth.npy"

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import csv
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -23,7 +22,7 @@ import torch
 import dist_core as dc
 from dist_core import losses
 
-from .observe import load as load_observations
+from .observe import load as load_observations, masks_at
 from .poses import load_cameras
 from .prior import load_prior, prior_ref
 from .stage import is_done, mark_done, read_json, settings_hash, write_json
@@ -39,8 +38,7 @@ class Problem:
         factor = cfg.optim.image_side / max(cams.size)
         self.cams = cams.scaled(factor)
         size = self.cams.size
-        self.masks = None if masks is None else torch.nn.functional.interpolate(
-            torch.tensor(masks, dtype=torch.float32)[:, None], size=size, mode="area")[:, 0] > 0.5
+        self.masks = None if masks is None else masks_at(masks, size)
         poses = read_json(workdir / "poses.done.json")
         self.use_depth = depth is not None and poses["poses_source"] != "colmap" and cfg.optim.w_depth > 0
         self.depth = None
@@ -56,8 +54,7 @@ class Problem:
 
     def loss(self, code, sim, views):
         wf = self.field(code, sim)
-        r, c = wf.bound()
-        out = dc.render(wf, self.cams[views], replace(self.rcfg, bound_radius=r, bound_center=c), normals=False)
+        out = dc.render(wf, self.cams[views], wf.bounded(self.rcfg), normals=False)
         terms = {"code": self.cfg.optim.w_code * losses.code_regularizer(code)}
         if self.masks is not None:
             terms["silhouette"] = self.cfg.optim.w_sil * losses.silhouette_loss(out, self.masks[views])
@@ -90,8 +87,7 @@ def _save(path: Path, state: dict) -> None:
 def _preview(prob: Problem, code, sim, frames_dir: Path, out: Path, view: int = 0) -> None:
     with torch.no_grad():
         wf = prob.field(code, sim)
-        r, c = wf.bound()
-        o = dc.render(wf, prob.cams[[view]], replace(prob.rcfg, bound_radius=r, bound_center=c))
+        o = dc.render(wf, prob.cams[[view]], wf.bounded(prob.rcfg))
     H, W = prob.cams.size
     img = cv2.resize(cv2.imread(str(frames_dir / f"{prob.names[view]}.png")), (W, H), interpolation=cv2.INTER_AREA)
     hit = o.hit[0].numpy()
