@@ -24,17 +24,21 @@ poses:
 observe:
   depth_keep: dense   # dense | "<p>%" | <points per frame>
 align:
-  headings: 8
-  views: 6
+  headings: 16        # 22.5 degree steps, then
+  refine_rounds: 3    # halvings of the step around the best (2.8 degrees)
+  views: 8
   image_side: 64
   hull_resolution: 64
   renderer: fast
 optim:
-  iters: 100
+  iters: 150
   views_per_step: 4
-  image_side: 64
-  lr_code: 0.03
+  rays_per_view: 2048 # pixels of the full frames per view and step; 0: whole images at image_side
+  boundary_frac: 0.5  # of those, drawn from a band around the mask outline
+  image_side: 64      # whole-image mode, the final IoU and the previews
+  lr_code: 0.01
   lr_sim: 0.001
+  lr_final: 0.1       # cosine decay of both rates to this fraction at the last step
   w_sil: 1.0
   w_depth: 1.0
   w_code: 0.01

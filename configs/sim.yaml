@@ -15,7 +15,7 @@ out: ???          # the VIDEO_DIR to write (required)
 shape:
   mesh: null      # a mesh file; normalised to the canonical frame
   analytic: null  # a fixed analytic shape, e.g. armchair (the shipped demo's)
-  category: chair # procedural category when mesh and analytic are null (INTERIM: boxes)
+  category: chair # procedural category (pipeline/shapes/procedural.py) when mesh and analytic are null
   seed: 0
   resolution: 128 # marching-cubes grid for analytic and procedural shapes
 

@@ -1,12 +1,15 @@
 """Stage ``align``: the initial canonical-to-world similarity, without ground truth.
 
 - centre and size from the masks' visual hull (voxels inside the mask of nearly every view
-  that sees them), scaled so the canonical unit sphere holds the hull with DeepSDF's 1.03;
-- up from the camera trajectory: the normal of the plane the camera centres lie near (people
-  film around an object), signed by the cameras' own up; the mean camera up when the
-  trajectory is too straight for a plane;
+  that sees them): per heading hypothesis, the centre of the hull's bounding box in that
+  hypothesis' canonical axes (as DeepSDF's normalisation centres a shape; a box in the
+  world's arbitrary axes, COLMAP's for instance, is off-centre for a rotated object), scaled
+  so the canonical unit sphere holds the hull with DeepSDF's 1.03;
+- up: the direction perpendicular to the cameras' image x axes (cameras are held level),
+  signed by their mean up;
 - heading: ``cfg.align.headings`` rotations about up, each scored by the silhouette IoU of
-  the prior's mean shape (code 0) against the masks; the best is kept.
+  the prior's mean shape (code 0) against the masks; the best is refined by
+  ``refine_rounds`` halvings of the step and kept.
 Writes ``init.json`` with the similarity, the code and every hypothesis' score.
 """
 from __future__ import annotations
@@ -79,14 +82,32 @@ def visual_hull(cams: dc.Camera, masks: np.ndarray, res: int = 64, agree: float 
 
 
 def up_direction(cams: dc.Camera) -> np.ndarray:
-    C = cams.centers.double().numpy()
-    cam_up = -cams.R.double().numpy()[:, 1, :].mean(0)  # image -y in world coordinates
+    """World up [3]: the direction most nearly perpendicular to every camera's x axis.
+
+    People hold cameras level (little roll), so the image x axes are horizontal whatever the
+    path; signed by the cameras' mean up. (The normal of the plane through the camera centres
+    assumes an orbit: on 8 frames of a handheld arc it was 24 degrees off.) Falls back to the
+    mean camera up when the x axes do not span the horizontal plane (a camera that never turns).
+    """
+    Rm = cams.R.double().numpy()
+    right = Rm[:, 0, :]  # image +x in world coordinates
+    cam_up = -Rm[:, 1, :].mean(0)  # image -y in world coordinates
     cam_up /= np.linalg.norm(cam_up)
-    _, s, vt = np.linalg.svd(C - C.mean(0))
-    if len(C) >= 3 and s[2] < 0.3 * s[1]:
-        n = vt[2]
-        return n if n @ cam_up > 0 else -n
-    return cam_up
+    w, v = np.linalg.eigh(right.T @ right / len(right))
+    if w[1] < 0.02:  # x axes within ~8 degrees of one direction: the null space is a plane
+        return cam_up
+    n = v[:, 0]
+    return n if n @ cam_up > 0 else -n
+
+
+def _normalisation(hull: np.ndarray, voxel: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, float]:
+    """World centre [3] and scale of the hull [V, 3] normalised in the canonical axes R (columns)."""
+    pc = hull @ R  # canonical-axis coordinates: R^T x per row
+    half = np.abs(voxel @ R) / 2  # the voxel's half extent along those axes (approximately)
+    lo, hi = pc.min(0) - half, pc.max(0) + half
+    c = (lo + hi) / 2
+    radius = np.linalg.norm(pc - c, axis=1).max() + np.linalg.norm(voxel) / 2
+    return R @ c, 1.03 * float(radius)
 
 
 def silhouette_iou(field, cams: dc.Camera, masks: torch.Tensor, cfg: dc.TracerConfig) -> float:
@@ -105,10 +126,6 @@ def run(cfg, workdir: Path) -> dict:
     if masks is None:
         raise InputError(cfg.input, "no masks/: the alignment needs object masks")
     hull, voxel = visual_hull(cams, masks, cfg.align.hull_resolution)
-    lo, hi = hull.min(0) - voxel / 2, hull.max(0) + voxel / 2
-    centre = (lo + hi) / 2
-    radius = np.linalg.norm(hull - centre, axis=1).max() + np.linalg.norm(voxel) / 2
-    scale = 1.03 * radius
     up = up_direction(cams)
     R_up = rotation_y_to(up)
 
@@ -123,16 +140,27 @@ def run(cfg, workdir: Path) -> dict:
     m = masks_at(masks[sel], small.size)
     rcfg = dc.TracerConfig.preset(cfg.align.renderer)
     hyps = []
-    for k in range(cfg.align.headings):
-        theta = 2 * math.pi * k / cfg.align.headings
+
+    def score(theta: float) -> dict:
         R = R_up @ dc.so3_exp(torch.tensor([0.0, theta, 0.0], dtype=torch.float64)).numpy()
+        centre, scale = _normalisation(hull, voxel, R)
         sim = dc.Sim3.from_matrix(scale, torch.tensor(R), torch.tensor(centre))
         wf = dc.SimilarityField(field, sim)
-        hyps.append({"heading_deg": round(math.degrees(theta), 2), "R": R.tolist(),
-                     "iou": silhouette_iou(wf, small, m, wf.bounded(rcfg))})
-    best = max(hyps, key=lambda h: h["iou"])
+        hyps.append({"heading_deg": round(math.degrees(theta) % 360, 2), "R": R.tolist(), "t": centre.tolist(),
+                     "scale": scale, "iou": silhouette_iou(wf, small, m, wf.bounded(rcfg))})
+        return hyps[-1]
+
+    step = 2 * math.pi / cfg.align.headings
+    best = max((score(k * step) for k in range(cfg.align.headings)), key=lambda h: h["iou"])
+    # Halve the step around the best a few times: the optimiser recovers little rotation, so a
+    # start 10 degrees off converged to a wrong shape (Chamfer x1000 23 against 1.3).
+    for _ in range(cfg.align.refine_rounds):
+        step /= 2
+        theta = math.radians(best["heading_deg"])
+        best = max([best, score(theta - step), score(theta + step)], key=lambda h: h["iou"])
+    scale = best["scale"]
     write_json(workdir / "init.json", {
-        "sim3": {"scale": scale, "R": best["R"], "t": centre.tolist()},
+        "sim3": {"scale": scale, "R": best["R"], "t": best["t"]},
         "code": code.tolist(), "up": up.tolist(), "hull_voxels": int(len(hull)), "hull_voxel_size": voxel.tolist(),
         "hypotheses": hyps, "best_heading_deg": best["heading_deg"], "best_iou": best["iou"],
     })

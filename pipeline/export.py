@@ -17,7 +17,7 @@ import dist_core as dc
 
 from .observe import load as load_observations
 from .poses import load_cameras
-from .prior import load_prior
+from .prior import decoder_mesh, load_prior
 from .stage import is_done, mark_done, read_json, settings_hash
 
 
@@ -44,7 +44,7 @@ def run(cfg, workdir: Path) -> dict:
         return done
     dec, code, sim = fitted(cfg, workdir)
     field = dec.bind(code)
-    verts, faces = dc.marching_cubes(field, resolution=cfg.export.resolution)
+    verts, faces = decoder_mesh(dec, code, cfg.export.resolution)  # as the prior's own report meshes
     dc.export_mesh(workdir / "mesh_canonical.ply", verts, faces)
     with torch.no_grad():
         world = sim.apply(torch.tensor(verts, dtype=torch.float32)).numpy()

@@ -108,6 +108,7 @@ def run(cfg, workdir: Path) -> dict:
     write_json(workdir / "frames.json", {
         "source_kind": kind, "width": size[0], "height": size[1], "source_size": [W, H], "scale": scale,
         "frames": records, "rejected_blurry": [frames[i][0] for i in rejected],
+        "input_names": [f[0] for f in frames],  # every input frame, kept or not (pose files may name any)
     })
     return mark_done(workdir, "ingest", key, {"frames": len(records), "rejected_blurry": len(rejected),
                                                "size": [size[0], size[1]]})

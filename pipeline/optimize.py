@@ -2,8 +2,11 @@
 
 Adam on the losses the observations allow: DIST's silhouette loss where masks exist, the
 depth loss where depth exists (only with given, metric poses: COLMAP's world has no metric
-scale), and the code regulariser. Each step renders ``views_per_step`` random views at a
-reduced size with the ``renderer`` preset. Restarts: the mean code and ``restarts`` random
+scale), and the code regulariser. Each step renders ``views_per_step`` random views with the
+``renderer`` preset: ``rays_per_view`` pixels of the full frames, ``boundary_frac`` of them
+drawn from a band around the mask's outline (where the silhouette loss lives; thin parts
+such as chair legs vanish in a downsampled image), or, with ``rays_per_view: 0``, whole
+images resized to ``image_side``. Restarts: the mean code and ``restarts`` random
 codes each run ``restart_iters`` steps; the lowest loss continues. A checkpoint every
 ``ckpt_every`` steps holds everything the loop needs (code, similarity, Adam moments, the
 view sampler's state), so a killed run resumes and ends where an uninterrupted one would.
@@ -36,31 +39,69 @@ class Problem:
         cams, self.names = load_cameras(workdir, dtype=torch.float32)
         masks, depth = load_observations(workdir)
         factor = cfg.optim.image_side / max(cams.size)
-        self.cams = cams.scaled(factor)
+        self.full_cams, self.cams = cams, cams.scaled(factor)
         size = self.cams.size
         self.masks = None if masks is None else masks_at(masks, size)
+        self.full_masks = None if masks is None else torch.tensor(masks > 0.5)
         poses = read_json(workdir / "poses.done.json")
         self.use_depth = depth is not None and poses["poses_source"] != "colmap" and cfg.optim.w_depth > 0
-        self.depth = None
+        self.depth = self.full_depth = None
         if self.use_depth:
-            d = torch.tensor(depth)[:, None]
+            self.full_depth = torch.tensor(depth)
             # Nearest sampling keeps sparse depth sparse; missing pixels stay 0.
-            self.depth = torch.nn.functional.interpolate(d, size=size, mode="nearest")[:, 0]
+            self.depth = torch.nn.functional.interpolate(self.full_depth[:, None], size=size, mode="nearest")[:, 0]
+        self.band = self._bands(masks) if masks is not None else None
         self.prior = load_prior(cfg)
         self.rcfg = dc.TracerConfig.preset(cfg.optim.renderer, gradient=cfg.optim.gradient)
+
+    def _bands(self, masks: np.ndarray) -> list[np.ndarray]:
+        """Flat pixel indices of each view's outline band (+-1.5% of the longer side)."""
+        k = max(1, round(0.015 * max(masks.shape[1:])))
+        kern = np.ones((2 * k + 1, 2 * k + 1), np.uint8)
+        out = []
+        for m in (masks > 0.5).astype(np.uint8):
+            band = cv2.dilate(m, kern) != cv2.erode(m, kern)
+            out.append(np.flatnonzero(band))
+        return out
+
+    def sample(self, rng: np.random.Generator) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The step's views [V] and pixel indices [V, N] (None: whole downsampled images)."""
+        o = self.cfg.optim
+        views = torch.tensor(rng.choice(self.cams.B, min(o.views_per_step, self.cams.B), replace=False))
+        if not o.rays_per_view:
+            return views, None
+        H, W = self.full_cams.size
+        n_band = round(o.rays_per_view * o.boundary_frac) if self.band is not None else 0
+        pix = []
+        for v in views.tolist():
+            uni = rng.integers(0, H * W, o.rays_per_view - n_band)
+            band = self.band[v] if self.band is not None and len(self.band[v]) else np.arange(H * W)
+            pix.append(np.concatenate([uni, band[rng.integers(0, len(band), n_band)]]))
+        return views, torch.tensor(np.stack(pix))
 
     def field(self, code, sim):
         return dc.SimilarityField(self.prior.bind(code), sim)
 
-    def loss(self, code, sim, views):
+    def loss(self, code, sim, views, pix=None):
+        """Total loss, its terms, the IoU of the rendered pixels and the render.
+        pix: flat pixel indices [V, N] of the full frames, or None for whole small images."""
         wf = self.field(code, sim)
-        out = dc.render(wf, self.cams[views], wf.bounded(self.rcfg), normals=False)
+        if pix is None:
+            out = dc.render(wf, self.cams[views], wf.bounded(self.rcfg), normals=False)
+            mask = None if self.masks is None else self.masks[views]
+            depth = None if self.depth is None else self.depth[views]
+        else:
+            W = self.full_cams.size[1]
+            uv = torch.stack([pix % W, pix // W], -1).to(self.full_cams.K.dtype) + 0.5  # pixel centres
+            out = dc.render(wf, self.full_cams[views], wf.bounded(self.rcfg), uv=uv, normals=False)
+            take = lambda a: None if a is None else torch.gather(a[views].flatten(1), 1, pix)  # noqa: E731
+            mask, depth = take(self.full_masks), take(self.full_depth)
         terms = {"code": self.cfg.optim.w_code * losses.code_regularizer(code)}
-        if self.masks is not None:
-            terms["silhouette"] = self.cfg.optim.w_sil * losses.silhouette_loss(out, self.masks[views])
-        if self.use_depth:
-            terms["depth"] = self.cfg.optim.w_depth * losses.depth_loss(out, self.depth[views])
-        iou = float((out.hit & self.masks[views]).sum() / (out.hit | self.masks[views]).sum().clamp_min(1)) if self.masks is not None else float("nan")
+        if mask is not None:
+            terms["silhouette"] = self.cfg.optim.w_sil * losses.silhouette_loss(out, mask)
+        if depth is not None:
+            terms["depth"] = self.cfg.optim.w_depth * losses.depth_loss(out, depth)
+        iou = float((out.hit & mask).sum() / (out.hit | mask).sum().clamp_min(1)) if mask is not None else float("nan")
         return sum(terms.values()), terms, iou, out
 
 
@@ -76,6 +117,15 @@ def _params(init: dict, code0: torch.Tensor):
 def _optimizer(cfg, code, sim):
     return torch.optim.Adam([{"params": [code], "lr": cfg.optim.lr_code},
                              {"params": sim.parameters(), "lr": cfg.optim.lr_sim}])
+
+
+def _set_lr(cfg, opt, it: int) -> None:
+    """Cosine decay from the configured rates to ``lr_final`` times them at the last step: the
+    late steps average out the noise of the few views and rays each step sees."""
+    o = cfg.optim
+    k = o.lr_final + (1 - o.lr_final) * 0.5 * (1 + np.cos(np.pi * it / max(1, o.iters - 1)))
+    for g, base in zip(opt.param_groups, (o.lr_code, o.lr_sim)):
+        g["lr"] = base * k
 
 
 def _save(path: Path, state: dict) -> None:
@@ -112,8 +162,7 @@ def _restarts(cfg, prob: Problem, init: dict, rng: np.random.Generator):
         code, sim = _params(init, s)
         opt = _optimizer(cfg, code, sim)
         for _ in range(cfg.optim.restart_iters):
-            views = torch.tensor(rng.choice(prob.cams.B, min(cfg.optim.views_per_step, prob.cams.B), replace=False))
-            loss, *_ = prob.loss(code, sim, views)
+            loss, *_ = prob.loss(code, sim, *prob.sample(rng))
             opt.zero_grad()
             loss.backward()
             opt.step()
@@ -152,8 +201,8 @@ def run(cfg, workdir: Path, progress=None) -> dict:
         start, rows, elapsed, restart_scores = ckpt["it"], ckpt["rows"], ckpt["elapsed"], ckpt["restart_scores"]
     frames_dir = workdir / "frames"
     for it in range(start, cfg.optim.iters):
-        views = torch.tensor(rng.choice(prob.cams.B, min(cfg.optim.views_per_step, prob.cams.B), replace=False))
-        loss, terms, iou, _ = prob.loss(code, sim, views)
+        _set_lr(cfg, opt, it)
+        loss, terms, iou, _ = prob.loss(code, sim, *prob.sample(rng))
         opt.zero_grad()
         loss.backward()
         opt.step()

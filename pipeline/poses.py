@@ -22,9 +22,11 @@ import numpy as np
 from .stage import InputError, is_done, mark_done, native_output_to, read_json, settings_hash, write_json
 
 
-def _frames(workdir: Path) -> tuple[dict, list[str]]:
+def _frames(workdir: Path) -> tuple[dict, list[str], set[str]]:
+    """frames.json, the kept frame names, and every input frame's name (kept or thinned out)."""
     doc = read_json(workdir / "frames.json")
-    return doc, [f["name"] for f in doc["frames"]]
+    names = [f["name"] for f in doc["frames"]]
+    return doc, names, set(doc.get("input_names", names))
 
 
 def _check_matrix(v, shape, path, what):
@@ -34,8 +36,9 @@ def _check_matrix(v, shape, path, what):
     return a
 
 
-def from_cameras_json(path: Path, names: list[str], scale: float):
-    """Per-frame (K, R, t) from a cameras.json with poses, or intrinsics only (None poses)."""
+def from_cameras_json(path: Path, known: set[str], scale: float):
+    """Per-frame (K, R, t) from a cameras.json with poses, or intrinsics only (None poses).
+    ``known``: every input frame's name; frames thinned out by ingest may be named."""
     doc = read_json(path)
     try:
         K = _check_matrix(doc["K"], (4,), path, "K")
@@ -46,7 +49,6 @@ def from_cameras_json(path: Path, names: list[str], scale: float):
         raise InputError(path, f"degenerate intrinsics K = {K.tolist()} (fx, fy must be positive)")
     if not frames:
         return K * scale, None
-    known = set(names)
     poses = {}
     for f in frames:
         if not isinstance(f, dict) or "name" not in f or "R" not in f or "t" not in f:
@@ -60,7 +62,7 @@ def from_cameras_json(path: Path, names: list[str], scale: float):
     return K * scale, poses
 
 
-def from_nerfstudio(path: Path, names: list[str], scale: float):
+def from_nerfstudio(path: Path, known: set[str], scale: float):
     """nerfstudio's camera-to-world in OpenGL axes (y up, z back) -> OpenCV world-to-camera."""
     doc = read_json(path)
     by_stem = {}
@@ -71,7 +73,7 @@ def from_nerfstudio(path: Path, names: list[str], scale: float):
         K = np.array([f.get("fl_x", doc.get("fl_x")), f.get("fl_y", doc.get("fl_y")),
                       f.get("cx", doc.get("cx")), f.get("cy", doc.get("cy"))], dtype=np.float64)
         by_stem[Path(f["file_path"]).stem] = (K * scale, R, -R @ c2w[:3, 3])
-    unknown = set(by_stem) - set(names)
+    unknown = set(by_stem) - known
     if unknown:
         raise InputError(path, f"names frame {sorted(unknown)[0]!r}, which is not among the input frames")
     return by_stem
@@ -128,7 +130,7 @@ def run_colmap(cfg, workdir: Path, names: list[str], size: tuple[int, int], K_kn
 
 def run(cfg, workdir: Path) -> dict:
     workdir = Path(workdir)
-    frames_doc, names = _frames(workdir)
+    frames_doc, names, known = _frames(workdir)
     src = Path(cfg.input)
     scale = frames_doc["scale"]
     size = (frames_doc["width"], frames_doc["height"])
@@ -138,7 +140,7 @@ def run(cfg, workdir: Path) -> dict:
         return done
     K_known, poses, pts, source = None, None, None, None
     if (src / "cameras.json").exists():
-        K_known, poses = from_cameras_json(src / "cameras.json", names, scale)
+        K_known, poses = from_cameras_json(src / "cameras.json", known, scale)
         source = "given" if poses else None
     if poses is None:
         model = next((d for d in (src / "sparse" / "0", src / "sparse") if (d / "images.bin").exists()
@@ -148,7 +150,7 @@ def run(cfg, workdir: Path) -> dict:
 
             poses, source = _model_poses(pycolmap.Reconstruction(str(model)), names, scale), "colmap_model"
         elif (src / "transforms.json").exists():
-            poses, source = from_nerfstudio(src / "transforms.json", names, scale), "nerfstudio"
+            poses, source = from_nerfstudio(src / "transforms.json", known, scale), "nerfstudio"
         else:
             poses, pts = run_colmap(cfg, workdir, names, size, K_known)
             source = "colmap"

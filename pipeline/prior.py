@@ -3,7 +3,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
+import torch
+
 import dist_core as dc
+from dist_core.decoder import bf16_supported
 
 from .stage import InputError
 
@@ -35,3 +39,11 @@ def load_prior(cfg) -> dc.Decoder:
     for p in dec.parameters():
         p.requires_grad_(False)  # the prior is fixed: only the code and the pose are fitted
     return dec
+
+
+def decoder_mesh(dec: dc.Decoder, code: torch.Tensor, resolution: int) -> tuple[np.ndarray, np.ndarray]:
+    """Marching cubes of the decoder at ``code`` [L] over [-1, 1]^3 (bf16 where fast)."""
+    dtype = torch.bfloat16 if bf16_supported("cpu") else torch.float32
+    field = dec.bind(code.detach()).for_marching(dtype)
+    # A trained decoder is only roughly 1-Lipschitz: a looser bound keeps thin parts.
+    return dc.marching_cubes(field, resolution=resolution, lipschitz=2.0)

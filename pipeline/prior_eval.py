@@ -37,6 +37,7 @@ import dist_core as dc
 from dist_core.decoder import bf16_supported
 
 from . import sdf_samples
+from .prior import decoder_mesh
 from .train import EvalConfig, TrainApp, clamped_l1, resolve_sources, use_bf16
 
 
@@ -70,14 +71,6 @@ def reconstruct(dec: dc.Decoder, pos: np.ndarray, neg: np.ndarray, cfg: EvalConf
     for prm in dec.parameters():
         prm.requires_grad_(True)
     return code.detach(), losses
-
-
-def decoder_mesh(dec: dc.Decoder, code: torch.Tensor, resolution: int) -> tuple[np.ndarray, np.ndarray]:
-    """Marching cubes of the decoder at ``code`` [L] over [-1, 1]^3 (bf16 where fast)."""
-    dtype = torch.bfloat16 if bf16_supported("cpu") else torch.float32
-    field = dec.bind(code.detach()).for_marching(dtype)
-    # A trained decoder is only roughly 1-Lipschitz: a looser bound keeps thin parts.
-    return dc.marching_cubes(field, resolution=resolution, lipschitz=2.0)
 
 
 def shade(verts: np.ndarray, faces: np.ndarray, size: int = 160) -> np.ndarray:

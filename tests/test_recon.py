@@ -15,7 +15,7 @@ import torch
 from test_renderer import _fitted_small_decoder
 
 BIN = Path(sys.executable).parent
-FAST = ["optim.iters=6", "optim.image_side=48", "align.headings=2", "align.views=3", "export.resolution=48",
+FAST = ["optim.iters=6", "optim.image_side=48", "align.headings=2", "align.refine_rounds=1", "optim.rays_per_view=256", "align.views=3", "export.resolution=48",
         "export.overlays=1", "ingest.max_frames=8", "evaluate.n_points=3000"]
 
 
@@ -57,7 +57,7 @@ def test_end_to_end_report_and_rerun_skips(scene, tmp_path):
         assert (work / f).exists(), f
     assert "Chamfer x1000" in r.stderr and "mesh.ply" in r.stderr
     init = json.loads((work / "init.json").read_text())
-    assert len(init["hypotheses"]) == 2
+    assert len(init["hypotheses"]) == 2 + 2  # two headings, one refinement round of two
     r2 = _cli(src, f"prior_dir={prior}", f"workdir={work}", *FAST)
     assert r2.returncode == 0
     rep2 = json.loads((work / "report.json").read_text())

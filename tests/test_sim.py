@@ -92,7 +92,7 @@ def test_canonical_normalisation():
     assert np.linalg.norm(c, axis=1).max() == pytest.approx(1 / 1.03)
 
 
-def test_interim_shapes_are_seeded():
+def test_procedural_shapes_are_seeded():
     cfg = sim_config(compose(["out=x", "shape.category=chair", "shape.seed=1", "shape.resolution=40"])).shape
     a, b = shape_mesh(cfg), shape_mesh(cfg)
     np.testing.assert_array_equal(a[0], b[0])

@@ -41,7 +41,7 @@ def _shape_source(sim: SimConfig) -> str:
         return f"mesh:{sim.shape.mesh}"
     if sim.shape.analytic:
         return f"analytic:{sim.shape.analytic}"
-    return f"interim-procedural:{sim.shape.category}"
+    return f"procedural:{sim.shape.category}"
 
 
 def _sequence(sim: SimConfig, trajectory, reporter: Reporter, timings: dict) -> tuple[Sequence, dict]:

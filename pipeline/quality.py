@@ -1,0 +1,136 @@
+"""The pipeline's quality table, measured by one command:
+
+    python -m pipeline.quality [--categories chair plane car] [--n 5] [--out docs/quality]
+                               [--work outputs/quality] [-- dist-recon overrides ...]
+
+For each category, the first ``--n`` held-out seeds of its prior (``models/<cat>/config.yaml``,
+``source.test_seeds``: shapes the prior never saw) are simulated as ``pmo`` scenes (Lin et
+al.'s 72-view orbits, textured, over photo backgrounds) and reconstructed twice by
+``dist-recon``: with the true cameras given, and with the cameras hidden (intrinsics only)
+so that COLMAP finds the poses. Reported per category: the median Chamfer x1000 of each
+mode, the median seconds per video, and, as the ceiling, the prior's own median for the
+same shapes reconstructed from dense SDF samples (``models/<cat>/report.json``).
+
+Runs go to ``--work`` and are resumable (finished stages are skipped); the table goes to
+``<out>.md`` and every figure to ``<out>.json``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+from omegaconf import OmegaConf
+
+from .prior import MODELS
+
+MODES = {"true cameras": "given", "COLMAP": "intrinsics"}  # mode -> the scene's cameras setting
+
+
+def _run(cmd: list[str], log: Path) -> int:
+    with open(log, "w") as f:
+        return subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT).returncode
+
+
+def one(category: str, seed: int, mode: str, work: Path, overrides: list[str]) -> dict:
+    """Simulate (once) and reconstruct one scene; the figures of its report.json."""
+    tag = f"{category}-{seed:05d}-{MODES[mode]}"
+    scene, run = work / "scenes" / tag, work / "runs" / tag
+    done = run / "quality.json"
+    if done.exists():
+        return json.loads(done.read_text())
+    bin_dir = Path(sys.executable).parent
+    if not (scene / "meta.json").exists():
+        scene.parent.mkdir(parents=True, exist_ok=True)
+        rc = _run([str(bin_dir / "dist-sim"), "scene=pmo", f"out={scene}", f"shape.category={category}",
+                   f"shape.seed={seed}", f"scene.cameras={MODES[mode]}"], work / "scenes" / f"{tag}.log")
+        if rc:
+            return {"run": tag, "error": f"dist-sim exited {rc} (see {work / 'scenes' / f'{tag}.log'})"}
+    run.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    rc = _run([str(bin_dir / "dist-recon"), str(scene), f"prior={category}", f"workdir={run}", *overrides],
+              run / "dist-recon.log")
+    seconds = time.perf_counter() - t0
+    if rc:
+        return {"run": tag, "error": f"dist-recon exited {rc} (see {run / 'dist-recon.log'})", "seconds": seconds}
+    rep = json.loads((run / "report.json").read_text())
+    res = {"run": tag, "category": category, "seed": seed, "mode": mode, "seconds": round(seconds, 1),
+           "chamfer_x1000": rep["chamfer_x1000"], "camera_centre_rmse_relative": rep.get("camera_centre_rmse_relative"),
+           "frames_used": rep["stages"]["poses"].get("frames_used"),
+           "frames": rep["stages"]["ingest"].get("frames")}
+    done.write_text(json.dumps(res, indent=1))
+    return res
+
+
+def ceiling(category: str, seeds: list[int]) -> list[float]:
+    """The prior's dense-sample reconstructions of these held-out shapes (its report.json)."""
+    per = json.loads((MODELS / category / "report.json").read_text())["chamfer_x1000"]["test"]["per_shape"]
+    return [per[f"{category}-{s:05d}"] for s in seeds if f"{category}-{s:05d}" in per]
+
+
+def _median(v: list[float]) -> float | None:
+    return statistics.median(v) if v else None
+
+
+def table(results: list[dict], ceilings: dict[str, list[float]]) -> str:
+    f = lambda v, d=3: "n/a" if v is None else f"{v:.{d}f}"  # noqa: E731
+    lines = ["| category | shapes | ceiling (dense SDF) | true cameras | ratio to ceiling | COLMAP | "
+             "ratio to true cameras | seconds per video (true / COLMAP) | COLMAP frames registered |",
+             "|---" * 9 + "|"]
+    for cat, ceil in ceilings.items():
+        by = {m: [r for r in results if r.get("category") == cat and r.get("mode") == m] for m in MODES}
+        med = {m: _median([r["chamfer_x1000"] for r in by[m] if r.get("chamfer_x1000") is not None]) for m in MODES}
+        sec = {m: _median([r["seconds"] for r in by[m]]) for m in MODES}
+        c = _median(ceil)
+        true, col = med["true cameras"], med["COLMAP"]
+        reg = sum(r["frames_used"] for r in by["COLMAP"]), sum(r["frames"] for r in by["COLMAP"])
+        lines.append(f"| {cat} | {len(by['true cameras'])} | {f(c)} | {f(true)} | "
+                     f"{f(true / c if true and c else None, 2)}x | {f(col)} | "
+                     f"{f(col / true if col and true else None, 2)}x | {f(sec['true cameras'], 0)} / {f(sec['COLMAP'], 0)} | "
+                     f"{reg[0]}/{reg[1]} |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> None:
+    from rich.console import Console
+
+    argv = sys.argv[1:] if argv is None else argv
+    overrides = argv[argv.index("--") + 1:] if "--" in argv else []
+    ap = argparse.ArgumentParser(prog="python -m pipeline.quality", description=__doc__.split("\n")[0])
+    ap.add_argument("--categories", nargs="+", default=["chair", "plane", "car"])
+    ap.add_argument("--n", type=int, default=5, help="held-out shapes per category")
+    ap.add_argument("--modes", nargs="+", default=list(MODES), choices=list(MODES))
+    ap.add_argument("--work", default="outputs/quality")
+    ap.add_argument("--out", default="docs/quality")
+    a = ap.parse_args(argv[: argv.index("--")] if "--" in argv else argv)
+    console = Console(stderr=True)
+    work = Path(a.work)
+    results, ceilings = [], {}
+    for cat in a.categories:
+        cfg = OmegaConf.load(MODELS / cat / "config.yaml")
+        lo, hi = cfg.prior.source.test_seeds
+        seeds = list(range(lo, hi))[: a.n]
+        ceilings[cat] = ceiling(cat, seeds)
+        for seed in seeds:
+            for mode in a.modes:
+                with console.status(f"{cat} {seed} {mode}..."):
+                    r = one(cat, seed, mode, work, overrides)
+                results.append(r)
+                console.print(f"{r['run']}: " + (r["error"] if "error" in r else
+                              f"Chamfer x1000 {r['chamfer_x1000']:.3f}, {r['seconds']:.0f} s, "
+                              f"{r['frames_used']}/{r['frames']} frames posed"), highlight=False)
+    md = table(results, ceilings)
+    out = Path(a.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    cmd = "python -m pipeline.quality " + " ".join(argv)
+    out.with_suffix(".md").write_text(f"<!-- made by: {cmd} -->\n{md}\n")
+    out.with_suffix(".json").write_text(json.dumps({"command": cmd, "ceilings": ceilings, "runs": results}, indent=1))
+    print(md)
+
+
+if __name__ == "__main__":
+    main()
