@@ -4,10 +4,11 @@
                                [--work outputs/quality] [-- dist-recon overrides ...]
 
 For each category, the first ``--n`` held-out seeds of its prior (``models/<cat>/config.yaml``,
-``source.test_seeds``: shapes the prior never saw) are simulated as ``pmo`` scenes (Lin et
-al.'s 72-view orbits, textured, over photo backgrounds) and reconstructed twice by
-``dist-recon``: with the true cameras given, and with the cameras hidden (intrinsics only)
-so that COLMAP finds the poses. Reported per category: the median Chamfer x1000 of each
+``source.test_seeds``: shapes the prior never saw) are simulated as ``--scene`` scenes
+(default ``pmo_ground``: Lin et al.'s 72-view orbits, textured, over photo backgrounds, on
+a textured ground plane; plain ``pmo`` gives COLMAP too little to register) and
+reconstructed twice by ``dist-recon``: with the true cameras given, and with the cameras
+hidden (intrinsics only) so that COLMAP finds the poses. Both modes see the same images. Reported per category: the median Chamfer x1000 of each
 mode, the median seconds per video, and, as the ceiling, the prior's own median for the
 same shapes reconstructed from dense SDF samples (``models/<cat>/report.json``).
 
@@ -22,6 +23,7 @@ import statistics
 import subprocess
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from omegaconf import OmegaConf
@@ -36,7 +38,7 @@ def _run(cmd: list[str], log: Path) -> int:
         return subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT).returncode
 
 
-def one(category: str, seed: int, mode: str, work: Path, overrides: list[str]) -> dict:
+def one(category: str, seed: int, mode: str, work: Path, overrides: list[str], scene_name: str = "pmo_ground") -> dict:
     """Simulate (once) and reconstruct one scene; the figures of its report.json."""
     tag = f"{category}-{seed:05d}-{MODES[mode]}"
     scene, run = work / "scenes" / tag, work / "runs" / tag
@@ -46,7 +48,7 @@ def one(category: str, seed: int, mode: str, work: Path, overrides: list[str]) -
     bin_dir = Path(sys.executable).parent
     if not (scene / "meta.json").exists():
         scene.parent.mkdir(parents=True, exist_ok=True)
-        rc = _run([str(bin_dir / "dist-sim"), "scene=pmo", f"out={scene}", f"shape.category={category}",
+        rc = _run([str(bin_dir / "dist-sim"), f"scene={scene_name}", f"out={scene}", f"shape.category={category}",
                    f"shape.seed={seed}", f"scene.cameras={MODES[mode]}"], work / "scenes" / f"{tag}.log")
         if rc:
             return {"run": tag, "error": f"dist-sim exited {rc} (see {work / 'scenes' / f'{tag}.log'})"}
@@ -97,6 +99,7 @@ def table(results: list[dict], ceilings: dict[str, list[float]]) -> str:
 
 def main(argv: list[str] | None = None) -> None:
     from rich.console import Console
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     argv = sys.argv[1:] if argv is None else argv
     overrides = argv[argv.index("--") + 1:] if "--" in argv else []
@@ -104,25 +107,32 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--categories", nargs="+", default=["chair", "plane", "car"])
     ap.add_argument("--n", type=int, default=5, help="held-out shapes per category")
     ap.add_argument("--modes", nargs="+", default=list(MODES), choices=list(MODES))
+    ap.add_argument("--scene", default="pmo_ground", help="scene preset (configs/scene/)")
+    ap.add_argument("--jobs", type=int, default=1, help="reconstructions run side by side")
     ap.add_argument("--work", default="outputs/quality")
     ap.add_argument("--out", default="docs/quality")
     a = ap.parse_args(argv[: argv.index("--")] if "--" in argv else argv)
     console = Console(stderr=True)
     work = Path(a.work)
-    results, ceilings = [], {}
+    ceilings, jobs = {}, []
     for cat in a.categories:
         cfg = OmegaConf.load(MODELS / cat / "config.yaml")
         lo, hi = cfg.prior.source.test_seeds
         seeds = list(range(lo, hi))[: a.n]
         ceilings[cat] = ceiling(cat, seeds)
-        for seed in seeds:
-            for mode in a.modes:
-                with console.status(f"{cat} {seed} {mode}..."):
-                    r = one(cat, seed, mode, work, overrides)
-                results.append(r)
-                console.print(f"{r['run']}: " + (r["error"] if "error" in r else
-                              f"Chamfer x1000 {r['chamfer_x1000']:.3f}, {r['seconds']:.0f} s, "
-                              f"{r['frames_used']}/{r['frames']} frames posed"), highlight=False)
+        jobs += [(cat, seed, mode) for seed in seeds for mode in a.modes]
+    results = []
+    with Progress(TextColumn("quality"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  console=console) as bar, ThreadPoolExecutor(max(1, a.jobs)) as pool:
+        task = bar.add_task("", total=len(jobs))
+        futures = [pool.submit(one, *j, work, overrides, a.scene) for j in jobs]
+        for fut in futures:  # in submission order, so the table's order does not depend on timing
+            r = fut.result()
+            results.append(r)
+            bar.advance(task)
+            console.print(f"{r['run']}: " + (r["error"] if "error" in r else
+                          f"Chamfer x1000 {r['chamfer_x1000']:.3f}, {r['seconds']:.0f} s, "
+                          f"{r['frames_used']}/{r['frames']} frames posed"), highlight=False)
     md = table(results, ceilings)
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
