@@ -5,7 +5,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: setup test test-all bench demo clean
+.PHONY: setup test test-all bench demo quality sizes clean
 
 setup: $(STAMP)
 
@@ -35,6 +35,26 @@ demo: setup
 		echo "make demo: the pipeline is here but the shipped chair prior (models/chair) is not yet;"; \
 		echo "  with your own prior: $(VENV)/bin/dist-recon examples/demo prior_dir=<folder in DeepSDF layout>"; \
 	fi
+
+# The pipeline's quality table (README): pmo_ground scenes of held-out shapes, true cameras and COLMAP.
+quality: setup
+	$(PY) -m pipeline.quality --categories chair plane car --n 5 --out docs/quality
+
+# What accuracy costs in time (README): four decoder sizes trained alike on 40 procedural chairs
+# (150 epochs), each evaluated on 10 held-out chairs (400 steps of 2000 samples, meshes at 128^3).
+SIZES := 8x512:256 8x256:128 6x192:64 4x128:32
+sizes: setup
+	@for s in $(SIZES); do \
+		shape=$${s%%:*}; code=$${s##*:}; n=$${shape%%x*}; w=$${shape##*x}; \
+		dims=$$(printf "$$w,%.0s" $$(seq $$n)); dims="[$${dims%,}]"; \
+		$(VENV)/bin/dist-train prior=chair out=runs/sizes/chair-$$shape "prior.decoder.dims=$$dims" \
+			prior.decoder.code_size=$$code "prior.decoder.latent_in=[$$((n / 2))]" "prior.source.train_seeds=[0,40]" \
+			"prior.source.meshes=[]" prior.training.epochs=150 prior.training.lr_halve_every=50 \
+			prior.training.threads=1 prior.eval.n_test=10 prior.eval.n_train=5 prior.eval.iters=400 \
+			prior.eval.samples_per_iter=2000 || exit 1; \
+		$(PY) -m pipeline.prior_eval --prior runs/sizes/chair-$$shape --threads 1 || exit 1; \
+	done
+	$(PY) -m pipeline.prior_eval --compare $(foreach s,$(SIZES),runs/sizes/chair-$(firstword $(subst :, ,$(s)))) | tee docs/decoder_sizes.md
 
 clean:
 	rm -rf $(VENV) bench_out .pytest_cache

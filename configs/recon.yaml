@@ -41,6 +41,7 @@ optim:
   lr_final: 0.1       # cosine decay of both rates to this fraction at the last step
   w_sil: 1.0
   w_depth: 1.0
+  w_photo: 0.0        # photometric warp to the nearest view (colour L1); 0: off
   w_code: 0.01
   renderer: fast
   gradient: implicit

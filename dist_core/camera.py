@@ -269,5 +269,5 @@ class SimilarityField(Field):
 
     def bounded(self, cfg, radius: float = 1.0):
         """``cfg`` (a TracerConfig) bounded by the world image of the canonical sphere."""
-        return replace(cfg, bound_radius=float(self.sim.scale * radius),
+        return replace(cfg, bound_radius=float(self.sim.scale.detach() * radius),
                        bound_center=tuple(float(v) for v in self.sim.trans.detach()))

@@ -72,13 +72,14 @@ def warp_loss(out1: RenderOutput, cam2: Camera, img1: torch.Tensor, img2: torch.
               depth2: torch.Tensor, agree: float = 1e-3) -> torch.Tensor:
     """Two-view photometric consistency (DIST's multi-view loss).
 
-    out1: render of view 1 (with grad); cam2: view 2 (B views paired with out1's);
-    img1, img2: [B, H, W, C] colours; depth2: [B, H, W] depth rendered in view 2 without
-    grad. View-1 hits are projected into view 2; a point counts only where its depth agrees
+    out1: render of view 1 (with grad), whole image or ``uv`` pixels; cam2: view 2 (B views
+    paired with out1's); img1: view 1's colours at out1's pixels, [B, H1, W1, C] or [B, N, C];
+    img2: [B, H, W, C] colours of view 2 and depth2: [B, H, W] its depth rendered without
+    grad, both at cam2's image size. View-1 hits are projected into view 2; a point counts only where its depth agrees
     with view 2's render (squared difference < ``agree``: the occlusion test) and it lands
     inside the image. L1 between view 1's colour and view 2's bilinear sample.
     """
-    B, H, W, C = img1.shape
+    B, H, W, C = img2.shape  # the image the points land in
     pts = out1.points.reshape(B, -1, 3)
     uv2, z2 = cam2.project(pts)
     d2 = sample_image(depth2[..., None], uv2.detach(), mode="nearest")[..., 0]

@@ -2,7 +2,9 @@
 
 Adam on the losses the observations allow: DIST's silhouette loss where masks exist, the
 depth loss where depth exists (only with given, metric poses: COLMAP's world has no metric
-scale), and the code regulariser. Each step renders ``views_per_step`` random views with the
+scale), DIST's photometric warp to each view's nearest neighbour with ``w_photo`` > 0 (colour
+at the rendered points against the neighbour's frame where the neighbour's render agrees on
+the depth), and the code regulariser. Each step renders ``views_per_step`` random views with the
 ``renderer`` preset: ``rays_per_view`` pixels of the full frames, ``boundary_frac`` of them
 drawn from a band around the mask's outline (where the silhouette loss lives; thin parts
 such as chair legs vanish in a downsampled image), or, with ``rays_per_view: 0``, whole
@@ -31,6 +33,19 @@ from .prior import load_prior, prior_ref
 from .stage import is_done, mark_done, read_json, settings_hash, write_json
 
 
+def outline_band(masks: np.ndarray, frac: float = 0.015) -> list[np.ndarray]:
+    """Flat pixel indices of each mask's outline band [N, H, W] -> N arrays: pixels within
+    ``frac`` of the longer side (at least 1 px) of a pixel of the other value."""
+    k = max(1, round(frac * max(masks.shape[1:])))
+    kern = np.ones((2 * k + 1, 2 * k + 1), np.uint8)
+    return [np.flatnonzero(cv2.dilate(m, kern) != cv2.erode(m, kern)) for m in (masks > 0.5).astype(np.uint8)]
+
+
+def pixel_uv(pix: torch.Tensor, width: int) -> torch.Tensor:
+    """Flat pixel indices [..., N] (row-major) -> their centres' coordinates uv [..., N, 2]."""
+    return torch.stack([pix % width, pix // width], -1).double() + 0.5
+
+
 class Problem:
     """Views, observations and the prior at the optimisation's image size."""
 
@@ -50,19 +65,24 @@ class Problem:
             self.full_depth = torch.tensor(depth)
             # Nearest sampling keeps sparse depth sparse; missing pixels stay 0.
             self.depth = torch.nn.functional.interpolate(self.full_depth[:, None], size=size, mode="nearest")[:, 0]
-        self.band = self._bands(masks) if masks is not None else None
+        self.band = outline_band(masks) if masks is not None else None
+        self.use_photo = cfg.optim.w_photo > 0
+        if self.use_photo:
+            self._photometric(workdir)
         self.prior = load_prior(cfg)
         self.rcfg = dc.TracerConfig.preset(cfg.optim.renderer, gradient=cfg.optim.gradient)
 
-    def _bands(self, masks: np.ndarray) -> list[np.ndarray]:
-        """Flat pixel indices of each view's outline band (+-1.5% of the longer side)."""
-        k = max(1, round(0.015 * max(masks.shape[1:])))
-        kern = np.ones((2 * k + 1, 2 * k + 1), np.uint8)
-        out = []
-        for m in (masks > 0.5).astype(np.uint8):
-            band = cv2.dilate(m, kern) != cv2.erode(m, kern)
-            out.append(np.flatnonzero(band))
-        return out
+    def _photometric(self, workdir: Path) -> None:
+        """Colours at full and optimisation size, and each view's partner: the nearest other
+        camera centre (most overlap, fewest occlusions)."""
+        imgs = np.stack([cv2.imread(str(workdir / "frames" / f"{n}.png"))[..., ::-1] for n in self.names])
+        self.full_rgb = torch.tensor(imgs.astype(np.float32) / 255)
+        h, w = self.cams.size
+        self.small_rgb = torch.nn.functional.interpolate(self.full_rgb.permute(0, 3, 1, 2), size=(h, w),
+                                                         mode="area").permute(0, 2, 3, 1)
+        C = self.full_cams.centers.double()
+        dist = torch.cdist(C, C) + torch.eye(len(C), dtype=C.dtype) * 1e9
+        self.partner = dist.argmin(1)
 
     def sample(self, rng: np.random.Generator) -> tuple[torch.Tensor, torch.Tensor | None]:
         """The step's views [V] and pixel indices [V, N] (None: whole downsampled images)."""
@@ -90,17 +110,24 @@ class Problem:
             out = dc.render(wf, self.cams[views], wf.bounded(self.rcfg), normals=False)
             mask = None if self.masks is None else self.masks[views]
             depth = None if self.depth is None else self.depth[views]
+            rgb = self.small_rgb[views] if self.use_photo else None
         else:
-            W = self.full_cams.size[1]
-            uv = torch.stack([pix % W, pix // W], -1).to(self.full_cams.K.dtype) + 0.5  # pixel centres
+            uv = pixel_uv(pix, self.full_cams.size[1]).to(self.full_cams.K.dtype)
             out = dc.render(wf, self.full_cams[views], wf.bounded(self.rcfg), uv=uv, normals=False)
             take = lambda a: None if a is None else torch.gather(a[views].flatten(1), 1, pix)  # noqa: E731
             mask, depth = take(self.full_masks), take(self.full_depth)
+            rgb = self.full_rgb[views].flatten(1, 2)[torch.arange(len(views))[:, None], pix] if self.use_photo else None
         terms = {"code": self.cfg.optim.w_code * losses.code_regularizer(code)}
         if mask is not None:
             terms["silhouette"] = self.cfg.optim.w_sil * losses.silhouette_loss(out, mask)
         if depth is not None:
             terms["depth"] = self.cfg.optim.w_depth * losses.depth_loss(out, depth)
+        if self.use_photo:
+            v2 = self.partner[views]
+            with torch.no_grad():  # the partner's depth only decides visibility (DIST's warp)
+                o2 = dc.render(wf, self.cams[v2], wf.bounded(self.rcfg), silhouette=False, normals=False)
+            depth2 = torch.where(o2.hit, o2.depth, torch.zeros_like(o2.depth))
+            terms["photo"] = self.cfg.optim.w_photo * losses.warp_loss(out, self.cams[v2], rgb, self.small_rgb[v2], depth2)
         iou = float((out.hit & mask).sum() / (out.hit | mask).sum().clamp_min(1)) if mask is not None else float("nan")
         return sum(terms.values()), terms, iou, out
 

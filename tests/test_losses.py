@@ -461,3 +461,17 @@ def test_code_regularizer_by_hand(sigma):
     assert abs(loss.item() - want) < 1e-5 * want
     loss.backward()
     torch.testing.assert_close(code.grad, 2 * code.detach() / code.numel() / sigma ** 2)
+
+
+def test_warp_loss_on_sampled_pixels_equals_the_whole_image_version():
+    """Colours given at uv-rendered pixels ([B, N, C]) give the loss of the full render."""
+    c1, c2 = two_views()
+    sphere = A.Sphere(0.5)
+    o1, img1 = photograph(sphere, c1)
+    o2, img2 = photograph(sphere, c2)
+    full = losses.warp_loss(dc.render(sphere, c1, cfg(**WARP_CFG)), c2, img1, img2, o2.depth)
+    H, W = c1.size
+    uv = c1.pixel_grid().reshape(1, -1, 2)
+    sampled = losses.warp_loss(dc.render(sphere, c1, cfg(**WARP_CFG), uv=uv), c2, img1.reshape(1, H * W, 3), img2, o2.depth)
+    assert full.item() > 0
+    assert abs(sampled.item() - full.item()) < 1e-3 * full.item() + 1e-7

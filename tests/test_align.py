@@ -1,0 +1,95 @@
+"""Alignment and optimisation helpers against independent truth: the up direction of level
+cameras in a rotated world, the per-heading normalisation of a box, the outline band, and the
+sampled-pixel render against the whole-image render it must reproduce."""
+import math
+
+import numpy as np
+import torch
+from scipy.spatial.transform import Rotation
+
+import dist_core as dc
+from dist_core import analytic as A
+from pipeline.align import _normalisation, up_direction
+from pipeline.optimize import outline_band, pixel_uv
+
+Q = Rotation.from_rotvec([1.2, -2.0, 0.7]).as_matrix()  # an arbitrary world frame (139 degrees)
+
+
+def _level_cameras(az_deg, elev_deg, Q=np.eye(3), roll_deg=None):
+    """Cameras on a path around the origin with y-up level x axes, then expressed in world Q."""
+    eyes, rng = [], np.random.default_rng(0)
+    for a, e in zip(np.radians(az_deg), np.radians(elev_deg)):
+        r = 2.3 + 0.2 * rng.standard_normal()
+        eyes.append([r * math.cos(e) * math.sin(a), r * math.sin(e), r * math.cos(e) * math.cos(a)])
+    cams = dc.Camera.look_at(eyes, [0.1, 0.0, -0.05], [0, 1, 0], (100.0, 100.0, 40.0, 30.0), (60, 80), dtype=torch.float64)
+    R = cams.R.numpy() @ Q.T  # world x' = Q x: R' = R Q^T, centres move with Q
+    if roll_deg is not None:
+        R = np.stack([Rotation.from_rotvec([0, 0, math.radians(r)]).as_matrix() @ Ri for r, Ri in zip(roll_deg, R)])
+    C = cams.centers.numpy() @ Q.T
+    t = -np.einsum("bij,bj->bi", R, C)
+    return dc.Camera(cams.K, torch.tensor(R), torch.tensor(t), cams.size)
+
+
+def test_up_is_perpendicular_to_level_camera_x_axes_in_any_world_frame():
+    # A short handheld-like arc (the trajectory-plane fit was 24 degrees off on such a path).
+    az = np.linspace(-70, 70, 8)
+    elev = 32 + 4 * np.sin(np.linspace(0, 3, 8))
+    for world in (np.eye(3), Q):
+        up = up_direction(_level_cameras(az, elev, world))
+        assert np.degrees(np.arccos(np.clip(up @ (world @ [0, 1, 0]), -1, 1))) < 1e-6
+    # A few degrees of roll per frame tilt it by about as much, not more.
+    roll = np.random.default_rng(1).normal(0, 2.0, len(az))
+    up = up_direction(_level_cameras(az, elev, Q, roll))
+    assert np.degrees(np.arccos(up @ (Q @ [0, 1, 0]))) < 3.0
+
+
+def test_up_falls_back_to_the_camera_up_when_the_cameras_never_turn():
+    cams = _level_cameras(np.zeros(5), np.full(5, 20.0))
+    up = up_direction(cams)
+    cam_up = -cams.R.numpy()[:, 1, :].mean(0)
+    assert np.allclose(up, cam_up / np.linalg.norm(cam_up))
+
+
+def test_normalisation_centres_the_box_in_the_hypothesis_axes():
+    """A box rotated by R in the world: its hull points, normalised in R's axes, give the box's
+    centre and the bounding sphere of its corners (DeepSDF's normalisation) whatever R is."""
+    half, centre = np.array([0.4, 0.7, 0.2]), np.array([0.3, -1.0, 2.0])
+    g = np.stack(np.meshgrid(*[np.linspace(-h, h, 21) for h in half], indexing="ij"), -1).reshape(-1, 3)
+    voxel = 2 * half / 20
+    for R in (np.eye(3), Q, Rotation.from_rotvec([0, 0.6, 0]).as_matrix()):
+        pts = g @ R.T + centre
+        c, scale = _normalisation(pts, voxel @ R.T, R)
+        assert np.allclose(c, centre, atol=1e-9)
+        radius = np.linalg.norm(half) + np.linalg.norm(voxel) / 2
+        assert abs(scale - 1.03 * radius) < 1e-9
+
+
+def test_outline_band_holds_the_pixels_next_to_the_other_value():
+    m = np.zeros((1, 60, 80), np.float32)
+    m[0, 20:40, 25:60] = 1
+    band = outline_band(m, frac=1 / 80)  # k = 1 px
+    inb = np.zeros(60 * 80, bool)
+    inb[band[0]] = True
+    inb = inb.reshape(60, 80)
+    b = m[0] > 0.5
+    pad = np.pad(b, 1, mode="edge")
+    neigh = np.zeros_like(b)
+    for dy in (-1, 0, 1):
+        for dx in (-1, 0, 1):
+            neigh |= pad[1 + dy:61 + dy, 1 + dx:81 + dx] != b
+    assert np.array_equal(inb, neigh)
+
+
+def test_sampled_pixels_render_as_in_the_whole_image():
+    """pixel_uv's centres reproduce the whole-image render at those pixels (index convention)."""
+    cams = dc.Camera.look_at([[0.3, 0.4, 2.5]], [0, 0, 0], [0, 1, 0], (70.0, 70.0, 40.0, 30.0), (60, 80))
+    field = A.Box((0.5, 0.3, 0.4))
+    cfg = dc.TracerConfig.preset("dist")
+    with torch.no_grad():
+        full = dc.render(field, cams, cfg, normals=False)
+        pix = torch.randint(0, 60 * 80, (1, 500), generator=torch.Generator().manual_seed(0))
+        part = dc.render(field, cams, cfg, uv=pixel_uv(pix, 80).float(), normals=False)
+    assert 50 < int(part.hit.sum()) < 450
+    assert torch.equal(part.hit, full.hit.flatten(1)[0, pix])
+    both = part.hit
+    assert torch.allclose(part.depth[both], full.depth.flatten(1)[0, pix][both], atol=1e-4)
