@@ -33,10 +33,10 @@ from rich.table import Table
 
 from . import CONFIG_DIR
 from . import align, evaluate, export, ingest, observe, optimize, poses
-from .stage import InputError
+from .stage import STAGES, InputError
 
 console = Console(stderr=True)
-STAGES = {"ingest": ingest, "poses": poses, "observe": observe, "align": align, "optimize": optimize, "export": export}
+MODULES = {name: globals()[name] for name in STAGES}  # the modules imported above, in stage order
 OmegaConf.register_new_resolver("basename", lambda p: Path(str(p)).resolve().name, replace=True)
 
 
@@ -56,7 +56,7 @@ def reconstruct(cfg: DictConfig) -> dict:
     if unknown or (cfg.only and cfg.only not in STAGES and cfg.only != "evaluate"):
         raise InputError("force/only", f"unknown stage {sorted(unknown or {cfg.only})[0]!r}; stages: {', '.join(STAGES)}, evaluate")
     timings, rows = {}, []
-    for name, mod in STAGES.items():
+    for name, mod in MODULES.items():
         if cfg.only and name != cfg.only:
             continue
         marker = workdir / f"{name}.done.json"

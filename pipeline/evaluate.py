@@ -18,9 +18,8 @@ from omegaconf import OmegaConf
 import dist_core as dc
 
 from .prior import prior_ref
-from .stage import read_json, write_json
+from .stage import STAGES, read_json, write_json
 
-STAGES = ("ingest", "poses", "observe", "align", "optimize", "export")
 
 
 def umeyama(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:

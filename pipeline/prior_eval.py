@@ -34,7 +34,6 @@ import torch
 from omegaconf import OmegaConf
 
 import dist_core as dc
-from dist_core.decoder import bf16_supported
 
 from . import sdf_samples
 from .prior import decoder_mesh

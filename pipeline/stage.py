@@ -16,6 +16,9 @@ from typing import Any
 
 from omegaconf import DictConfig, OmegaConf
 
+# The stages in the order they run (``evaluate`` follows them and reads their summaries).
+STAGES = ("ingest", "poses", "observe", "align", "optimize", "export")
+
 
 class InputError(Exception):
     """Bad user input: the CLI prints the one-line message and exits with code 2."""
