@@ -43,6 +43,9 @@ optim:
   w_depth: 1.0
   w_photo: 0.0        # photometric warp to the nearest view (colour L1); 0: off
   w_code: 0.01
+  refine_cameras: false  # per-camera pose updates (COLMAP's noise); optim/cameras.json
+  lr_cam: 1.0e-4
+  w_cam: 1.0
   renderer: fast
   gradient: implicit
   restarts: 0

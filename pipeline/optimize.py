@@ -4,7 +4,9 @@ Adam on the losses the observations allow: DIST's silhouette loss where masks ex
 depth loss where depth exists (only with given, metric poses: COLMAP's world has no metric
 scale), DIST's photometric warp to each view's nearest neighbour with ``w_photo`` > 0 (colour
 at the rendered points against the neighbour's frame where the neighbour's render agrees on
-the depth), and the code regulariser. Each step renders ``views_per_step`` random views with the
+the depth), and the code regulariser. With ``refine_cameras`` each camera also gets a pose
+update (rotation, translation in its own frame; ``lr_cam``, kept small by ``w_cam``), and
+the refined cameras go to ``optim/cameras.json``. Each step renders ``views_per_step`` random views with the
 ``renderer`` preset: ``rays_per_view`` pixels of the full frames, ``boundary_frac`` of them
 drawn from a band around the mask's outline (where the silhouette loss lives; thin parts
 such as chair legs vanish in a downsampled image), or, with ``rays_per_view: 0``, whole
@@ -102,18 +104,23 @@ class Problem:
     def field(self, code, sim):
         return dc.SimilarityField(self.prior.bind(code), sim)
 
-    def loss(self, code, sim, views, pix=None):
+    def views(self, cams: dc.Camera, views, delta):
+        """cams[views], moved by the per-camera pose updates delta [B, 6] when refined."""
+        return cams[views] if delta is None else cams[views].updated(delta[views].to(cams.K.dtype))
+
+    def loss(self, code, sim, views, pix=None, delta=None):
         """Total loss, its terms, the IoU of the rendered pixels and the render.
-        pix: flat pixel indices [V, N] of the full frames, or None for whole small images."""
+        pix: flat pixel indices [V, N] of the full frames, or None for whole small images;
+        delta: per-camera pose updates [B, 6] (``refine_cameras``) or None."""
         wf = self.field(code, sim)
         if pix is None:
-            out = dc.render(wf, self.cams[views], wf.bounded(self.rcfg), normals=False)
+            out = dc.render(wf, self.views(self.cams, views, delta), wf.bounded(self.rcfg), normals=False)
             mask = None if self.masks is None else self.masks[views]
             depth = None if self.depth is None else self.depth[views]
             rgb = self.small_rgb[views] if self.use_photo else None
         else:
             uv = pixel_uv(pix, self.full_cams.size[1]).to(self.full_cams.K.dtype)
-            out = dc.render(wf, self.full_cams[views], wf.bounded(self.rcfg), uv=uv, normals=False)
+            out = dc.render(wf, self.views(self.full_cams, views, delta), wf.bounded(self.rcfg), uv=uv, normals=False)
             take = lambda a: None if a is None else torch.gather(a[views].flatten(1), 1, pix)  # noqa: E731
             mask, depth = take(self.full_masks), take(self.full_depth)
             rgb = self.full_rgb[views].flatten(1, 2)[torch.arange(len(views))[:, None], pix] if self.use_photo else None
@@ -124,10 +131,13 @@ class Problem:
             terms["depth"] = self.cfg.optim.w_depth * losses.depth_loss(out, depth)
         if self.use_photo:
             v2 = self.partner[views]
+            cam2 = self.views(self.cams, v2, delta)
             with torch.no_grad():  # the partner's depth only decides visibility (DIST's warp)
-                o2 = dc.render(wf, self.cams[v2], wf.bounded(self.rcfg), silhouette=False, normals=False)
+                o2 = dc.render(wf, cam2, wf.bounded(self.rcfg), silhouette=False, normals=False)
             depth2 = torch.where(o2.hit, o2.depth, torch.zeros_like(o2.depth))
-            terms["photo"] = self.cfg.optim.w_photo * losses.warp_loss(out, self.cams[v2], rgb, self.small_rgb[v2], depth2)
+            terms["photo"] = self.cfg.optim.w_photo * losses.warp_loss(out, cam2, rgb, self.small_rgb[v2], depth2)
+        if delta is not None:  # pose updates stay small: SfM is right up to noise
+            terms["cameras"] = self.cfg.optim.w_cam * delta.pow(2).sum(1).mean()
         iou = float((out.hit & mask).sum() / (out.hit | mask).sum().clamp_min(1)) if mask is not None else float("nan")
         return sum(terms.values()), terms, iou, out
 
@@ -141,9 +151,17 @@ def _params(init: dict, code0: torch.Tensor):
     return code, sim
 
 
-def _optimizer(cfg, code, sim):
-    return torch.optim.Adam([{"params": [code], "lr": cfg.optim.lr_code},
-                             {"params": sim.parameters(), "lr": cfg.optim.lr_sim}])
+def _optimizer(cfg, code, sim, delta=None):
+    groups = [{"params": [code], "lr": cfg.optim.lr_code}, {"params": sim.parameters(), "lr": cfg.optim.lr_sim}]
+    if delta is not None:
+        groups.append({"params": [delta], "lr": cfg.optim.lr_cam})
+    return torch.optim.Adam(groups)
+
+
+def _camera_delta(cfg, n_views: int):
+    """Per-camera pose updates [B, 6] = (rotation, translation), zero at the start; None when
+    the cameras stay fixed."""
+    return torch.zeros(n_views, 6, requires_grad=True) if cfg.optim.refine_cameras else None
 
 
 def _set_lr(cfg, opt, it: int) -> None:
@@ -151,8 +169,16 @@ def _set_lr(cfg, opt, it: int) -> None:
     late steps average out the noise of the few views and rays each step sees."""
     o = cfg.optim
     k = o.lr_final + (1 - o.lr_final) * 0.5 * (1 + np.cos(np.pi * it / max(1, o.iters - 1)))
-    for g, base in zip(opt.param_groups, (o.lr_code, o.lr_sim)):
+    for g, base in zip(opt.param_groups, (o.lr_code, o.lr_sim, o.lr_cam)):
         g["lr"] = base * k
+
+
+def _write_cameras(src: Path, dst: Path, cams: dc.Camera) -> None:
+    """``src`` (the poses stage's cameras.json) with the refined poses."""
+    doc = read_json(src)
+    for f, R, t in zip(doc["frames"], cams.R.tolist(), cams.t.tolist()):
+        f["R"], f["t"] = R, t
+    write_json(dst, doc)
 
 
 def _save(path: Path, state: dict) -> None:
@@ -215,13 +241,17 @@ def run(cfg, workdir: Path, progress=None) -> dict:
         rng = np.random.default_rng(cfg.seed)
         code0, restart_scores = _restarts(cfg, prob, init, rng)
         code, sim = _params(init, code0)
-        opt = _optimizer(cfg, code, sim)
+        delta = _camera_delta(cfg, prob.cams.B)
+        opt = _optimizer(cfg, code, sim, delta)
         start, rows, elapsed = 0, [], 0.0
     else:
         code, sim = _params(init, ckpt["code"])
         for p, v in zip(sim.parameters(), ckpt["sim"]):
             p.data.copy_(v)
-        opt = _optimizer(cfg, code, sim)
+        delta = _camera_delta(cfg, prob.cams.B)
+        if delta is not None:
+            delta.data.copy_(ckpt["delta"])
+        opt = _optimizer(cfg, code, sim, delta)
         opt.load_state_dict(ckpt["opt"])
         rng = np.random.default_rng()
         rng.bit_generator.state = ckpt["rng"]
@@ -229,7 +259,7 @@ def run(cfg, workdir: Path, progress=None) -> dict:
     frames_dir = workdir / "frames"
     for it in range(start, cfg.optim.iters):
         _set_lr(cfg, opt, it)
-        loss, terms, iou, _ = prob.loss(code, sim, *prob.sample(rng))
+        loss, terms, iou, _ = prob.loss(code, sim, *prob.sample(rng), delta=delta)
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -242,6 +272,7 @@ def run(cfg, workdir: Path, progress=None) -> dict:
         if (it + 1) % cfg.optim.ckpt_every == 0 or it + 1 == cfg.optim.iters:
             _save(ckpt_path, {"key": key, "it": it + 1, "code": code.detach().clone(),
                               "sim": [p.detach().clone() for p in sim.parameters()], "opt": opt.state_dict(),
+                              "delta": None if delta is None else delta.detach().clone(),
                               "rng": rng.bit_generator.state, "rows": rows, "restart_scores": restart_scores,
                               "elapsed": elapsed + time.perf_counter() - t0})
     with open(out / "log.csv", "w", newline="") as f:
@@ -249,12 +280,17 @@ def run(cfg, workdir: Path, progress=None) -> dict:
         w.writeheader()
         w.writerows(rows)
     with torch.no_grad():
-        final_iou = np.mean([prob.loss(code, sim, torch.tensor([v]))[2] for v in range(prob.cams.B)]) if prob.masks is not None else None
+        final_iou = np.mean([prob.loss(code, sim, torch.tensor([v]), delta=delta)[2] for v in range(prob.cams.B)]) if prob.masks is not None else None
     result = {"code": code.detach().tolist(),
               "sim3": {"scale": float(sim.scale), "R": sim.R.detach().tolist(), "t": sim.trans.detach().tolist()},
               "iters": cfg.optim.iters, "final_loss": rows[-1]["loss"] if rows else None,
               "mean_iou_all_views": None if final_iou is None else float(final_iou),
               "used_depth": prob.use_depth, "restart_losses": restart_scores}
+    if delta is not None:
+        result["camera_updates"] = {"names": prob.names, "delta": delta.detach().tolist(),
+                                    "max_rotation_deg": float(delta[:, :3].norm(dim=1).max().rad2deg()),
+                                    "max_translation": float(delta[:, 3:].norm(dim=1).max())}
+        _write_cameras(workdir / "cameras.json", out / "cameras.json", prob.full_cams.updated(delta.detach()))
     write_json(out / "result.json", result)
     return mark_done(workdir, "optimize", key, {"iters": cfg.optim.iters, "final_loss": result["final_loss"],
                                                 "mean_iou": result["mean_iou_all_views"], "used_depth": prob.use_depth})

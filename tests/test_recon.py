@@ -149,8 +149,10 @@ def test_colmap_registering_too_few_frames_is_a_clear_error(tmp_path):
 
 
 def test_killed_optimize_resumes_to_the_same_result(scene, tmp_path):
+    """With every optimised quantity on (code, similarity, camera updates, photometric term)."""
     src, prior = scene
-    args = [src, f"prior_dir={prior}", *FAST, "optim.iters=30", "optim.ckpt_every=3"]
+    args = [src, f"prior_dir={prior}", *FAST, "optim.iters=30", "optim.ckpt_every=3", "optim.refine_cameras=true",
+            "optim.lr_cam=1e-3", "optim.w_photo=0.05"]
     ref = tmp_path / "ref"
     assert _cli(*args, f"workdir={ref}").returncode == 0
     work = tmp_path / "killed"
@@ -171,3 +173,13 @@ def test_killed_optimize_resumes_to_the_same_result(scene, tmp_path):
     b = json.loads((work / "optim" / "result.json").read_text())
     np.testing.assert_allclose(a["code"], b["code"], rtol=0, atol=1e-6)
     np.testing.assert_allclose(a["sim3"]["t"], b["sim3"]["t"], rtol=0, atol=1e-6)
+    da, db = np.array(a["camera_updates"]["delta"]), np.array(b["camera_updates"]["delta"])
+    assert np.abs(da).max() > 1e-4  # the cameras did move
+    np.testing.assert_allclose(da, db, rtol=0, atol=1e-6)
+    log = (work / "optim" / "log.csv").read_text().splitlines()[0]
+    assert "photo" in log and "cameras" in log
+    refined = json.loads((work / "optim" / "cameras.json").read_text())
+    given = json.loads((work / "cameras.json").read_text())
+    assert [f["name"] for f in refined["frames"]] == [f["name"] for f in given["frames"]]
+    moved = max(np.abs(np.array(f["t"]) - np.array(g["t"])).max() for f, g in zip(refined["frames"], given["frames"]))
+    assert 0 < moved < 0.1
