@@ -52,6 +52,8 @@ optim:
   restart_iters: 10
   restart_sigma: 0.05
   ckpt_every: 10
+  keep_best: true     # keep the checkpointed state with the best silhouette IoU on val_views
+  val_views: 8
   preview_every: 50
 export:
   resolution: 128

@@ -62,6 +62,8 @@ def reconstruct(cfg: DictConfig) -> dict:
         marker = workdir / f"{name}.done.json"
         if name in force:
             marker.unlink(missing_ok=True)
+            for f in getattr(mod, "RESUME_FILES", ()):  # forced means from the start, not resumed
+                (workdir / f).unlink(missing_ok=True)
         before = marker.read_text() if marker.exists() else None
         t0 = time.perf_counter()
         if name == "optimize":

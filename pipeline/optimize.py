@@ -6,7 +6,10 @@ scale), DIST's photometric warp to each view's nearest neighbour with ``w_photo`
 at the rendered points against the neighbour's frame where the neighbour's render agrees on
 the depth), and the code regulariser. With ``refine_cameras`` each camera also gets a pose
 update (rotation, translation in its own frame; ``lr_cam``, kept small by ``w_cam``), and
-the refined cameras go to ``optim/cameras.json``. Each step renders ``views_per_step`` random views with the
+the refined cameras go to ``optim/cameras.json``. With ``keep_best``, the state kept is the
+checkpointed one (every ``ckpt_every`` steps, and the start) whose silhouette IoU over
+``val_views`` fixed whole views is highest: where the prior cannot explain the masks, the
+loss kept falling while the IoU fell (the demo's armchair: 0.56 to 0.30). Each step renders ``views_per_step`` random views with the
 ``renderer`` preset: ``rays_per_view`` pixels of the full frames, ``boundary_frac`` of them
 drawn from a band around the mask's outline (where the silhouette loss lives; thin parts
 such as chair legs vanish in a downsampled image), or, with ``rays_per_view: 0``, whole
@@ -46,6 +49,10 @@ def outline_band(masks: np.ndarray, frac: float = 0.015) -> list[np.ndarray]:
 def pixel_uv(pix: torch.Tensor, width: int) -> torch.Tensor:
     """Flat pixel indices [..., N] (row-major) -> their centres' coordinates uv [..., N, 2]."""
     return torch.stack([pix % width, pix // width], -1).double() + 0.5
+
+
+RESUME_FILES = ("optim/ckpt.pt",)  # what force=[optimize] deletes so that it starts over
+CKPT_LAYOUT = 3  # bumped when the checkpoint's content changes (3: the best state so far)
 
 
 class Problem:
@@ -126,7 +133,11 @@ class Problem:
             rgb = self.full_rgb[views].flatten(1, 2)[torch.arange(len(views))[:, None], pix] if self.use_photo else None
         terms = {"code": self.cfg.optim.w_code * losses.code_regularizer(code)}
         if mask is not None:
-            terms["silhouette"] = self.cfg.optim.w_sil * losses.silhouette_loss(out, mask)
+            # In canonical units: world SDF values are s times canonical ones, and a miss costs
+            # its distance while a false hit costs at most the margin, so in a world s = 3 times
+            # larger (COLMAP's demo frame) growing paid off and the scale drifted up.
+            s = sim.scale.detach()
+            terms["silhouette"] = self.cfg.optim.w_sil * losses.silhouette_loss(out, mask, margin=1e-2 * s) / s
         if depth is not None:
             terms["depth"] = self.cfg.optim.w_depth * losses.depth_loss(out, depth)
         if self.use_photo:
@@ -152,9 +163,17 @@ def _params(init: dict, code0: torch.Tensor):
 
 
 def _optimizer(cfg, code, sim, delta=None):
-    groups = [{"params": [code], "lr": cfg.optim.lr_code}, {"params": sim.parameters(), "lr": cfg.optim.lr_sim}]
+    """Adam; each group keeps its configured rate in ``base_lr`` (``_set_lr`` decays from it).
+    The similarity's translation moves in canonical units (its rate times the initial scale),
+    so a COLMAP world of any size converges alike."""
+    o = cfg.optim
+    groups = [{"params": [code], "base_lr": o.lr_code},
+              {"params": [sim.log_scale, sim.rot], "base_lr": o.lr_sim},
+              {"params": [sim.trans], "base_lr": o.lr_sim * float(sim.scale.detach())}]
     if delta is not None:
-        groups.append({"params": [delta], "lr": cfg.optim.lr_cam})
+        groups.append({"params": [delta], "base_lr": o.lr_cam})
+    for g in groups:
+        g["lr"] = g["base_lr"]
     return torch.optim.Adam(groups)
 
 
@@ -169,8 +188,20 @@ def _set_lr(cfg, opt, it: int) -> None:
     late steps average out the noise of the few views and rays each step sees."""
     o = cfg.optim
     k = o.lr_final + (1 - o.lr_final) * 0.5 * (1 + np.cos(np.pi * it / max(1, o.iters - 1)))
-    for g, base in zip(opt.param_groups, (o.lr_code, o.lr_sim, o.lr_cam)):
-        g["lr"] = base * k
+    for g in opt.param_groups:
+        g["lr"] = g["base_lr"] * k
+
+
+def _snapshot(prob: "Problem", code, sim, delta, it: int) -> dict | None:
+    """The state at step ``it`` with its silhouette IoU over ``val_views`` whole views (the
+    same views each time, at ``image_side``); None without masks."""
+    if prob.masks is None:
+        return None
+    views = torch.tensor(np.linspace(0, prob.cams.B - 1, min(prob.cams.B, prob.cfg.optim.val_views)).round().astype(int))
+    with torch.no_grad():
+        iou = prob.loss(code, sim, views, delta=delta)[2]
+    return {"it": it, "val_iou": iou, "code": code.detach().clone(), "sim": [p.detach().clone() for p in sim.parameters()],
+            "delta": None if delta is None else delta.detach().clone()}
 
 
 def _write_cameras(src: Path, dst: Path, cams: dc.Camera) -> None:
@@ -234,8 +265,8 @@ def run(cfg, workdir: Path, progress=None) -> dict:
     init = read_json(workdir / "init.json")
     ckpt_path = out / "ckpt.pt"
     ckpt = torch.load(ckpt_path, weights_only=False) if ckpt_path.exists() else None
-    if ckpt is not None and ckpt["key"] != key:
-        ckpt = None  # settings changed: start over
+    if ckpt is not None and (ckpt["key"] != key or ckpt.get("layout") != CKPT_LAYOUT):
+        ckpt = None  # settings or the checkpoint's layout changed: start over
     t0 = time.perf_counter()
     if ckpt is None:
         rng = np.random.default_rng(cfg.seed)
@@ -243,7 +274,7 @@ def run(cfg, workdir: Path, progress=None) -> dict:
         code, sim = _params(init, code0)
         delta = _camera_delta(cfg, prob.cams.B)
         opt = _optimizer(cfg, code, sim, delta)
-        start, rows, elapsed = 0, [], 0.0
+        start, rows, elapsed, best = 0, [], 0.0, _snapshot(prob, code, sim, delta, 0)
     else:
         code, sim = _params(init, ckpt["code"])
         for p, v in zip(sim.parameters(), ckpt["sim"]):
@@ -256,6 +287,7 @@ def run(cfg, workdir: Path, progress=None) -> dict:
         rng = np.random.default_rng()
         rng.bit_generator.state = ckpt["rng"]
         start, rows, elapsed, restart_scores = ckpt["it"], ckpt["rows"], ckpt["elapsed"], ckpt["restart_scores"]
+        best = ckpt["best"]
     frames_dir = workdir / "frames"
     for it in range(start, cfg.optim.iters):
         _set_lr(cfg, opt, it)
@@ -270,22 +302,34 @@ def run(cfg, workdir: Path, progress=None) -> dict:
         if (it + 1) % cfg.optim.preview_every == 0 or it + 1 == cfg.optim.iters:
             _preview(prob, code, sim, frames_dir, out / "previews" / f"iter_{it + 1:04d}.png")
         if (it + 1) % cfg.optim.ckpt_every == 0 or it + 1 == cfg.optim.iters:
-            _save(ckpt_path, {"key": key, "it": it + 1, "code": code.detach().clone(),
+            now = _snapshot(prob, code, sim, delta, it + 1)
+            if best is None or (now["val_iou"] is not None and now["val_iou"] >= best["val_iou"]):
+                best = now
+            rows[-1]["val_iou"] = now["val_iou"]
+            _save(ckpt_path, {"best": best, "key": key, "layout": CKPT_LAYOUT, "it": it + 1, "code": code.detach().clone(),
                               "sim": [p.detach().clone() for p in sim.parameters()], "opt": opt.state_dict(),
                               "delta": None if delta is None else delta.detach().clone(),
                               "rng": rng.bit_generator.state, "rows": rows, "restart_scores": restart_scores,
                               "elapsed": elapsed + time.perf_counter() - t0})
     with open(out / "log.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=sorted({k for r in rows for k in r}, key=list(rows[0]).index if rows else None))
+        w = csv.DictWriter(f, fieldnames=list(dict.fromkeys(k for r in rows for k in r)))  # val_iou: checkpoint rows only
         w.writeheader()
         w.writerows(rows)
+    if cfg.optim.keep_best and best is not None and best["it"] != cfg.optim.iters:
+        code.data.copy_(best["code"])  # a later iterate fitted the masks worse: keep the best one
+        for p, v in zip(sim.parameters(), best["sim"]):
+            p.data.copy_(v)
+        if delta is not None:
+            delta.data.copy_(best["delta"])
     with torch.no_grad():
         final_iou = np.mean([prob.loss(code, sim, torch.tensor([v]), delta=delta)[2] for v in range(prob.cams.B)]) if prob.masks is not None else None
     result = {"code": code.detach().tolist(),
               "sim3": {"scale": float(sim.scale), "R": sim.R.detach().tolist(), "t": sim.trans.detach().tolist()},
               "iters": cfg.optim.iters, "final_loss": rows[-1]["loss"] if rows else None,
               "mean_iou_all_views": None if final_iou is None else float(final_iou),
-              "used_depth": prob.use_depth, "restart_losses": restart_scores}
+              "used_depth": prob.use_depth, "restart_losses": restart_scores,
+              "kept_iter": best["it"] if cfg.optim.keep_best and best is not None else cfg.optim.iters,
+              "kept_val_iou": None if best is None else best["val_iou"]}
     if delta is not None:
         result["camera_updates"] = {"names": prob.names, "delta": delta.detach().tolist(),
                                     "max_rotation_deg": float(delta[:, :3].norm(dim=1).max().rad2deg()),

@@ -1,4 +1,5 @@
 """dist-recon end to end on a small simulated scene, bad input, and resuming a killed run."""
+import csv
 import json
 import shutil
 import signal
@@ -56,6 +57,10 @@ def test_end_to_end_report_and_rerun_skips(scene, tmp_path):
     for f in ("mesh.ply", "mesh_canonical.ply", "report.md", "optim/log.csv", "init.json"):
         assert (work / f).exists(), f
     assert "Chamfer x1000" in r.stderr and "mesh.ply" in r.stderr
+    res = json.loads((work / "optim" / "result.json").read_text())
+    log = list(csv.DictReader(open(work / "optim" / "log.csv")))
+    val = [float(r["val_iou"]) for r in log if r.get("val_iou")]
+    assert val and res["kept_val_iou"] >= max(val) - 1e-9 and res["kept_iter"] in (0, 6)  # the start or the end
     init = json.loads((work / "init.json").read_text())
     assert len(init["hypotheses"]) == 2 + 2  # two headings, one refinement round of two
     r2 = _cli(src, f"prior_dir={prior}", f"workdir={work}", *FAST)
@@ -152,7 +157,7 @@ def test_killed_optimize_resumes_to_the_same_result(scene, tmp_path):
     """With every optimised quantity on (code, similarity, camera updates, photometric term)."""
     src, prior = scene
     args = [src, f"prior_dir={prior}", *FAST, "optim.iters=30", "optim.ckpt_every=3", "optim.refine_cameras=true",
-            "optim.lr_cam=1e-3", "optim.w_photo=0.05"]
+            "optim.lr_cam=1e-3", "optim.w_photo=0.05", "optim.keep_best=false"]  # the last state, not the best
     ref = tmp_path / "ref"
     assert _cli(*args, f"workdir={ref}").returncode == 0
     work = tmp_path / "killed"
