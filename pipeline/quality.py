@@ -109,6 +109,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--modes", nargs="+", default=list(MODES), choices=list(MODES))
     ap.add_argument("--scene", default="pmo_ground", help="scene preset (configs/scene/)")
     ap.add_argument("--jobs", type=int, default=1, help="reconstructions run side by side")
+    ap.add_argument("--report-only", action="store_true", help="tabulate the finished runs; run nothing")
     ap.add_argument("--work", default="outputs/quality")
     ap.add_argument("--out", default="docs/quality")
     a = ap.parse_args(argv[: argv.index("--")] if "--" in argv else argv)
@@ -124,6 +125,9 @@ def main(argv: list[str] | None = None) -> None:
     results = []
     with Progress(TextColumn("quality"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   console=console) as bar, ThreadPoolExecutor(max(1, a.jobs)) as pool:
+        if a.report_only:  # shapes finished in every mode only, so the modes compare like with like
+            fin = lambda c, sd, m: (work / "runs" / f"{c}-{sd:05d}-{MODES[m]}" / "quality.json").exists()  # noqa: E731
+            jobs = [j for j in jobs if all(fin(j[0], j[1], m) for m in a.modes)]
         task = bar.add_task("", total=len(jobs))
         futures = [pool.submit(one, *j, work, overrides, a.scene) for j in jobs]
         for fut in futures:  # in submission order, so the table's order does not depend on timing
@@ -133,6 +137,9 @@ def main(argv: list[str] | None = None) -> None:
             console.print(f"{r['run']}: " + (r["error"] if "error" in r else
                           f"Chamfer x1000 {r['chamfer_x1000']:.3f}, {r['seconds']:.0f} s, "
                           f"{r['frames_used']}/{r['frames']} frames posed"), highlight=False)
+    if a.report_only:  # the ceiling over the same shapes as the runs
+        ran = {(r["category"], r["seed"]) for r in results if "category" in r}
+        ceilings = {c: ceiling(c, sorted(sd for cc, sd in ran if cc == c)) for c in ceilings}
     md = table(results, ceilings)
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
