@@ -153,3 +153,30 @@ def test_a_mesh_folder_alone_is_a_source(tmp_path):
     rep = prior_eval.evaluate(tmp_path / "out", ev, out=tmp_path / "report")
     c = rep["chamfer_x1000"]
     assert c["validation"]["n"] == 1 and c["train"]["n"] == 2 and c["test"]["n"] == 0
+
+
+SHIPPED = sorted(p.parent.name for p in (Path(__file__).resolve().parent.parent / "models").glob("*/specs.json"))
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_shipped_prior_loads_and_its_report_matches_it(name):
+    """Each committed prior: DeepSDF layout loads, <= 4 MB shipped, trained with its committed
+    config, and its report was made from these weights (same decoder, >= 20 held-out shapes)."""
+    import dist_core as dc
+    from pipeline.prior import prior_path
+
+    root = prior_path(name)
+    dec = dc.Decoder.load(root)
+    shipped = sum((root / f).stat().st_size for f in ("specs.json", "ModelParameters/latest.pth", "LatentCodes/latest.pth"))
+    assert shipped <= 4 * 2**20
+    cfg = OmegaConf.load(root / "config.yaml")
+    committed = OmegaConf.load(Path(__file__).resolve().parent.parent / "configs" / "prior" / f"{name}.yaml")
+    assert OmegaConf.to_container(cfg.prior.decoder) == OmegaConf.to_container(committed.decoder)
+    assert cfg.prior.training.epochs == committed.training.epochs
+    rep = json.loads((root / "report.json").read_text())
+    assert rep["parameters"] == sum(p.numel() for p in dec.parameters())
+    assert rep["chamfer_x1000"]["test"]["n"] >= 20 and rep["chamfer_x1000"]["test"]["failed"] == 0
+    assert dec.epoch == cfg.prior.training.epochs
+    with torch.no_grad():
+        f = dec.bind(dec.codes[0])(torch.rand(64, 3) * 2 - 1)
+    assert torch.isfinite(f).all()
