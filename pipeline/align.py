@@ -146,17 +146,17 @@ def run(cfg, workdir: Path) -> dict:
         centre, scale = _normalisation(hull, voxel, R)
         sim = dc.Sim3.from_matrix(scale, torch.tensor(R), torch.tensor(centre))
         wf = dc.SimilarityField(field, sim)
-        hyps.append({"heading_deg": round(math.degrees(theta) % 360, 2), "R": R.tolist(), "t": centre.tolist(),
-                     "scale": scale, "iou": silhouette_iou(wf, small, m, wf.bounded(rcfg))})
+        hyps.append({"heading_deg": round(math.degrees(theta) % 360, 2), "heading_rad": theta, "R": R.tolist(),
+                     "t": centre.tolist(), "scale": scale, "iou": silhouette_iou(wf, small, m, wf.bounded(rcfg))})
         return hyps[-1]
 
     step = 2 * math.pi / cfg.align.headings
     best = max((score(k * step) for k in range(cfg.align.headings)), key=lambda h: h["iou"])
     # Halve the step around the best a few times: the optimiser recovers little rotation, so a
-    # start 10 degrees off converged to a wrong shape (Chamfer x1000 23 against 1.3).
+    # start 8 degrees off converged to a wrong shape (Chamfer x1000 23.5 against 1.16).
     for _ in range(cfg.align.refine_rounds):
         step /= 2
-        theta = math.radians(best["heading_deg"])
+        theta = best["heading_rad"]
         best = max([best, score(theta - step), score(theta + step)], key=lambda h: h["iou"])
     scale = best["scale"]
     write_json(workdir / "init.json", {

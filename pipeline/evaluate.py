@@ -21,7 +21,6 @@ from .prior import prior_ref
 from .stage import STAGES, read_json, write_json
 
 
-
 def umeyama(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
     """s, R, t minimising |dst - (s R src + t)|^2 over points [N, 3] (Umeyama 1991)."""
     mu_s, mu_d = src.mean(0), dst.mean(0)

@@ -4,20 +4,24 @@ Adam on the losses the observations allow: DIST's silhouette loss where masks ex
 depth loss where depth exists (only with given, metric poses: COLMAP's world has no metric
 scale), DIST's photometric warp to each view's nearest neighbour with ``w_photo`` > 0 (colour
 at the rendered points against the neighbour's frame where the neighbour's render agrees on
-the depth), and the code regulariser. With ``refine_cameras`` each camera also gets a pose
-update (rotation, translation in its own frame; ``lr_cam``, kept small by ``w_cam``), and
-the refined cameras go to ``optim/cameras.json``. With ``keep_best``, the state kept is the
-checkpointed one (every ``ckpt_every`` steps, and the start) whose silhouette IoU over
-``val_views`` fixed whole views is highest: where the prior cannot explain the masks, the
-loss kept falling while the IoU fell (the demo's armchair: 0.56 to 0.30). Each step renders ``views_per_step`` random views with the
-``renderer`` preset: ``rays_per_view`` pixels of the full frames, ``boundary_frac`` of them
-drawn from a band around the mask's outline (where the silhouette loss lives; thin parts
-such as chair legs vanish in a downsampled image), or, with ``rays_per_view: 0``, whole
-images resized to ``image_side``. Restarts: the mean code and ``restarts`` random
-codes each run ``restart_iters`` steps; the lowest loss continues. A checkpoint every
-``ckpt_every`` steps holds everything the loop needs (code, similarity, Adam moments, the
-view sampler's state), so a killed run resumes and ends where an uninterrupted one would.
-Writes ``optim/ckpt.pt``, ``optim/log.csv``, ``optim/result.json``, ``optim/previews/``.
+the depth), and the code regulariser.
+
+Each step renders ``views_per_step`` random views with the ``renderer`` preset:
+``rays_per_view`` pixels of the full frames, ``boundary_frac`` of them drawn from a band
+around the mask's outline (where the silhouette loss lives; thin parts such as chair legs
+vanish in a downsampled image), or, with ``rays_per_view: 0``, whole images resized to
+``image_side``. With ``refine_cameras`` each camera also gets a pose update (rotation,
+translation in its own frame; ``lr_cam``, kept small by ``w_cam``), and the refined cameras
+go to ``optim/cameras.json``. Restarts: the mean code and ``restarts`` random codes each run
+``restart_iters`` steps; the lowest loss continues.
+
+A checkpoint every ``ckpt_every`` steps holds everything the loop needs (code, similarity,
+camera updates, Adam moments, the view sampler's state), so a killed run resumes and ends
+where an uninterrupted one would. With ``keep_best``, the state kept is the checkpointed one
+(or the start) whose silhouette IoU over ``val_views`` fixed whole views is highest: where
+the prior cannot explain the masks, the loss kept falling while the IoU fell (the demo's
+armchair: 0.56 to 0.30). Writes ``optim/ckpt.pt``, ``optim/log.csv``, ``optim/result.json``,
+``optim/previews/``.
 """
 from __future__ import annotations
 
@@ -52,7 +56,7 @@ def pixel_uv(pix: torch.Tensor, width: int) -> torch.Tensor:
 
 
 RESUME_FILES = ("optim/ckpt.pt",)  # what force=[optimize] deletes so that it starts over
-CKPT_LAYOUT = 3  # bumped when the checkpoint's content changes (3: the best state so far)
+CKPT_LAYOUT = 4  # bumped when the checkpoint's content changes (4: states as _state dicts)
 
 
 class Problem:
@@ -133,9 +137,9 @@ class Problem:
             rgb = self.full_rgb[views].flatten(1, 2)[torch.arange(len(views))[:, None], pix] if self.use_photo else None
         terms = {"code": self.cfg.optim.w_code * losses.code_regularizer(code)}
         if mask is not None:
-            # In canonical units: world SDF values are s times canonical ones, and a miss costs
-            # its distance while a false hit costs at most the margin, so in a world s = 3 times
-            # larger (COLMAP's demo frame) growing paid off and the scale drifted up.
+            # In canonical units (world SDF values are s times canonical ones): a miss costs its
+            # distance, a false hit at most the margin, so the balance must not depend on the
+            # size of COLMAP's world. (On the demo, s = 3, the scale still drifts up: 2.98 to 3.2.)
             s = sim.scale.detach()
             terms["silhouette"] = self.cfg.optim.w_sil * losses.silhouette_loss(out, mask, margin=1e-2 * s) / s
         if depth is not None:
@@ -192,6 +196,21 @@ def _set_lr(cfg, opt, it: int) -> None:
         g["lr"] = g["base_lr"] * k
 
 
+def _state(code, sim, delta) -> dict:
+    """A copy of what is optimised: code [L], similarity parameters, camera updates [B, 6]."""
+    return {"code": code.detach().clone(), "sim": [p.detach().clone() for p in sim.parameters()],
+            "delta": None if delta is None else delta.detach().clone()}
+
+
+def _restore(state: dict, code, sim, delta) -> None:
+    """Write a ``_state`` back into the optimised tensors (in place: Adam keeps its references)."""
+    code.data.copy_(state["code"])
+    for p, v in zip(sim.parameters(), state["sim"]):
+        p.data.copy_(v)
+    if delta is not None:
+        delta.data.copy_(state["delta"])
+
+
 def _snapshot(prob: "Problem", code, sim, delta, it: int) -> dict | None:
     """The state at step ``it`` with its silhouette IoU over ``val_views`` whole views (the
     same views each time, at ``image_side``); None without masks."""
@@ -200,8 +219,7 @@ def _snapshot(prob: "Problem", code, sim, delta, it: int) -> dict | None:
     views = torch.tensor(np.linspace(0, prob.cams.B - 1, min(prob.cams.B, prob.cfg.optim.val_views)).round().astype(int))
     with torch.no_grad():
         iou = prob.loss(code, sim, views, delta=delta)[2]
-    return {"it": it, "val_iou": iou, "code": code.detach().clone(), "sim": [p.detach().clone() for p in sim.parameters()],
-            "delta": None if delta is None else delta.detach().clone()}
+    return {"it": it, "val_iou": iou, **_state(code, sim, delta)}
 
 
 def _write_cameras(src: Path, dst: Path, cams: dc.Camera) -> None:
@@ -276,12 +294,9 @@ def run(cfg, workdir: Path, progress=None) -> dict:
         opt = _optimizer(cfg, code, sim, delta)
         start, rows, elapsed, best = 0, [], 0.0, _snapshot(prob, code, sim, delta, 0)
     else:
-        code, sim = _params(init, ckpt["code"])
-        for p, v in zip(sim.parameters(), ckpt["sim"]):
-            p.data.copy_(v)
+        code, sim = _params(init, ckpt["state"]["code"])
         delta = _camera_delta(cfg, prob.cams.B)
-        if delta is not None:
-            delta.data.copy_(ckpt["delta"])
+        _restore(ckpt["state"], code, sim, delta)
         opt = _optimizer(cfg, code, sim, delta)
         opt.load_state_dict(ckpt["opt"])
         rng = np.random.default_rng()
@@ -303,24 +318,19 @@ def run(cfg, workdir: Path, progress=None) -> dict:
             _preview(prob, code, sim, frames_dir, out / "previews" / f"iter_{it + 1:04d}.png")
         if (it + 1) % cfg.optim.ckpt_every == 0 or it + 1 == cfg.optim.iters:
             now = _snapshot(prob, code, sim, delta, it + 1)
-            if best is None or (now["val_iou"] is not None and now["val_iou"] >= best["val_iou"]):
-                best = now
-            rows[-1]["val_iou"] = now["val_iou"]
-            _save(ckpt_path, {"best": best, "key": key, "layout": CKPT_LAYOUT, "it": it + 1, "code": code.detach().clone(),
-                              "sim": [p.detach().clone() for p in sim.parameters()], "opt": opt.state_dict(),
-                              "delta": None if delta is None else delta.detach().clone(),
-                              "rng": rng.bit_generator.state, "rows": rows, "restart_scores": restart_scores,
-                              "elapsed": elapsed + time.perf_counter() - t0})
+            if now is not None:
+                rows[-1]["val_iou"] = now["val_iou"]
+                if now["val_iou"] >= best["val_iou"]:
+                    best = now
+            _save(ckpt_path, {"key": key, "layout": CKPT_LAYOUT, "it": it + 1, "state": _state(code, sim, delta),
+                              "best": best, "opt": opt.state_dict(), "rng": rng.bit_generator.state, "rows": rows,
+                              "restart_scores": restart_scores, "elapsed": elapsed + time.perf_counter() - t0})
     with open(out / "log.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(dict.fromkeys(k for r in rows for k in r)))  # val_iou: checkpoint rows only
         w.writeheader()
         w.writerows(rows)
     if cfg.optim.keep_best and best is not None and best["it"] != cfg.optim.iters:
-        code.data.copy_(best["code"])  # a later iterate fitted the masks worse: keep the best one
-        for p, v in zip(sim.parameters(), best["sim"]):
-            p.data.copy_(v)
-        if delta is not None:
-            delta.data.copy_(best["delta"])
+        _restore(best, code, sim, delta)  # a later iterate fitted the masks worse: keep the best one
     with torch.no_grad():
         final_iou = np.mean([prob.loss(code, sim, torch.tensor([v]), delta=delta)[2] for v in range(prob.cams.B)]) if prob.masks is not None else None
     result = {"code": code.detach().tolist(),

@@ -8,8 +8,8 @@ For each category, the first ``--n`` held-out seeds of its prior (``models/<cat>
 (default ``pmo_ground``: Lin et al.'s 72-view orbits, textured, over photo backgrounds, on
 a textured ground plane; plain ``pmo`` gives COLMAP too little to register) and
 reconstructed twice by ``dist-recon``: with the true cameras given, and with the cameras
-hidden (intrinsics only) so that COLMAP finds the poses. Both modes see the same images. Reported per category: the median Chamfer x1000 of each
-mode, the median seconds per video, and, as the ceiling, the prior's own median for the
+hidden (intrinsics only) so that COLMAP finds the poses. Both modes see the same images.
+Reported per category: the median Chamfer x1000 of each mode, the median seconds per video, and, as the ceiling, the prior's own median for the
 same shapes reconstructed from dense SDF samples (``models/<cat>/report.json``).
 
 Runs go to ``--work`` and are resumable (finished stages are skipped); the table goes to
@@ -38,9 +38,14 @@ def _run(cmd: list[str], log: Path) -> int:
         return subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT).returncode
 
 
+def _tag(category: str, seed: int, mode: str) -> str:
+    """A run's name: its scene and work folder under ``--work``."""
+    return f"{category}-{seed:05d}-{MODES[mode]}"
+
+
 def one(category: str, seed: int, mode: str, work: Path, overrides: list[str], scene_name: str = "pmo_ground") -> dict:
     """Simulate (once) and reconstruct one scene; the figures of its report.json."""
-    tag = f"{category}-{seed:05d}-{MODES[mode]}"
+    tag = _tag(category, seed, mode)
     scene, run = work / "scenes" / tag, work / "runs" / tag
     done = run / "quality.json"
     if done.exists():
@@ -126,8 +131,7 @@ def main(argv: list[str] | None = None) -> None:
     with Progress(TextColumn("quality"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   console=console) as bar, ThreadPoolExecutor(max(1, a.jobs)) as pool:
         if a.report_only:  # shapes finished in every mode only, so the modes compare like with like
-            fin = lambda c, sd, m: (work / "runs" / f"{c}-{sd:05d}-{MODES[m]}" / "quality.json").exists()  # noqa: E731
-            jobs = [j for j in jobs if all(fin(j[0], j[1], m) for m in a.modes)]
+            jobs = [j for j in jobs if all((work / "runs" / _tag(j[0], j[1], m) / "quality.json").exists() for m in a.modes)]
         task = bar.add_task("", total=len(jobs))
         futures = [pool.submit(one, *j, work, overrides, a.scene) for j in jobs]
         for fut in futures:  # in submission order, so the table's order does not depend on timing
