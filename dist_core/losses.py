@@ -40,8 +40,10 @@ def silhouette_loss(out: RenderOutput, mask: torch.Tensor, margin: float = 1e-2)
     """DIST's silhouette loss on the smallest f along each ray.
 
     Object pixels the render misses pull that value down to 0 (``relu(f_min)``); background
-    pixels it hits push their surface value up (``relu(margin - f_min)``: a hit has f ~ 0, so
-    the margin, above any convergence threshold, keeps the gradient alive).
+    pixels it hits push their value up (``relu(margin - f_min)``): the surface value, f ~ 0,
+    or, when rendered with ``background=~mask``, the deepest f along the ray, so that the
+    loss measures how far the ray is from missing. The margin, above any convergence
+    threshold, keeps the gradient alive.
     mask: [B, H, W] (or [B, N]) bool. Averaged over all pixels.
     """
     mask = mask.bool()

@@ -13,7 +13,14 @@ gradients with one differentiable step at each ray's stopping point:
 The silhouette value is f at the point of smallest |f| along the ray (DIST): a hit ray's
 point is its surface point; a ray that never entered the bounding sphere uses the sphere
 point nearest to it plus its distance from the sphere, so the value stays finite and still
-pulls the ray toward the object.
+pulls the ray toward the object. Hits on pixels marked ``background`` take the deepest f
+along the ray instead (the smallest of ``interior_samples`` samples from the hit to the
+bounding sphere's exit, differentiated at that sample): the ray misses exactly when that value
+rises above 0, as a missed ray hits exactly when its smallest f falls to 0, so both halves of
+the silhouette loss have the gradient of the event they score. f at the surface point would
+move the visible surface along its normal, which inside the rendered silhouette does not
+remove the hit: on a plane seen from above, the false hits on the wings' tops pushed the
+whole shape down, away from the masks (translation gradient of the wrong sign, measured).
 """
 from __future__ import annotations
 
@@ -60,12 +67,14 @@ def _guard(gv: torch.Tensor, eps: float) -> torch.Tensor:
 
 
 def render(field, cams: Camera, cfg: TracerConfig | None = None, uv: torch.Tensor | None = None,
-           silhouette: bool = True, normals: bool = True) -> RenderOutput:
+           silhouette: bool = True, normals: bool = True, background: torch.Tensor | None = None) -> RenderOutput:
     """Render ``field`` (world frame) seen by ``cams``.
 
     uv: optional pixel coordinates [B, N, 2] to render instead of the whole image (sparse
     depth, photometric warps); coarse-to-fine needs a full image and is skipped then.
     silhouette / normals: skip those outputs' extra field queries when they are not needed.
+    background: optional bool [B, H, W] (or [B, N] with ``uv``), the pixels that should show
+    no object: their hits get the deepest f along the ray as ``min_sdf`` (module docstring).
     """
     start = time.perf_counter()
     cfg = cfg or TracerConfig.preset("dist")
@@ -95,6 +104,12 @@ def render(field, cams: Camera, cfg: TracerConfig | None = None, uv: torch.Tenso
             queries += n
             t = t.index_put((h,), th)
             nrm = nrm.index_put((h,), safe_normalize(g))
+            if silhouette and background is not None and cfg.interior_samples > 0:
+                bg = background.reshape(-1).to(hit.device)[h].nonzero()[:, 0]
+                if bg.numel():
+                    fd, n = _deepest_sdf(field, o[h[bg]], d[h[bg]], th[bg].detach(), cfg)
+                    queries += n
+                    f0 = f0.index_put((bg,), torch.where(fd.detach() < f0[bg].detach(), fd, f0[bg]))
             min_sdf = min_sdf.index_put((h,), f0)
         elif h.numel():
             t = t.index_put((h,), t0[h])
@@ -195,6 +210,22 @@ def _dist_depth(field, oh, dh, t0h, res, h, cfg: TracerConfig):
     fk = field(xk[valid]).to(oh.dtype)
     resid = torch.zeros_like(bt).index_put((valid.nonzero(as_tuple=True)), fk - fk.detach())
     return t0h + cfg.dist_ratio * resid.sum(-1), int(valid.sum())
+
+
+def _deepest_sdf(field, o, d, t_hit, cfg: TracerConfig):
+    """The smallest f [M] from the hits t_hit to the bounding sphere's exit, differentiable at
+    its sample (a min's gradient is its argument's); returns (values, queries)."""
+    _, t_far, _ = ray_sphere(o.detach(), d.detach(), cfg.bound_radius, cfg.bound_center)
+    k = cfg.interior_samples
+    # Squared spacing: the first samples lie within a few thousandths of the radius of the hit
+    # (thin parts: a wing, a chair's back), the last ones far apart across the sphere.
+    s = (torch.arange(1, k + 1, dtype=o.dtype, device=o.device) / k) ** 2
+    ts = t_hit[:, None] + (t_far - t_hit).clamp_min(0)[:, None] * s
+    with torch.no_grad():
+        xs = o.detach()[:, None] + ts[..., None] * d.detach()[:, None]
+        fs = field(xs.reshape(-1, 3)).reshape(ts.shape).to(o.dtype)
+    tj = ts.gather(1, fs.argmin(1, keepdim=True))[:, 0]
+    return field(o + tj[:, None] * d).to(o.dtype), o.shape[0] * (k + 1)
 
 
 def _miss_sdf(field, o, d, t_min, cfg: TracerConfig):

@@ -54,6 +54,7 @@ class TracerConfig:
     refine: bool = True  # final Newton step along the ray at each hit (no extra queries)
     refine_guard: float = 0.02  # least |grad f . v| in that step: bounds it at grazing rays
     refine_max: float = 1e-3  # only hits with |f| below this are refined
+    interior_samples: int = 32  # samples along a background hit's ray for its deepest f (silhouette)
     chunk: int = 1 << 16  # points per field call in the march
 
     @classmethod

@@ -125,21 +125,23 @@ class Problem:
         delta: per-camera pose updates [B, 6] (``refine_cameras``) or None."""
         wf = self.field(code, sim)
         if pix is None:
-            out = dc.render(wf, self.views(self.cams, views, delta), wf.bounded(self.rcfg), normals=False)
             mask = None if self.masks is None else self.masks[views]
+            out = dc.render(wf, self.views(self.cams, views, delta), wf.bounded(self.rcfg), normals=False,
+                            background=None if mask is None else ~mask)
             depth = None if self.depth is None else self.depth[views]
             rgb = self.small_rgb[views] if self.use_photo else None
         else:
             uv = pixel_uv(pix, self.full_cams.size[1]).to(self.full_cams.K.dtype)
-            out = dc.render(wf, self.views(self.full_cams, views, delta), wf.bounded(self.rcfg), uv=uv, normals=False)
             take = lambda a: None if a is None else torch.gather(a[views].flatten(1), 1, pix)  # noqa: E731
             mask, depth = take(self.full_masks), take(self.full_depth)
+            out = dc.render(wf, self.views(self.full_cams, views, delta), wf.bounded(self.rcfg), uv=uv, normals=False,
+                            background=None if mask is None else ~mask)
             rgb = self.full_rgb[views].flatten(1, 2)[torch.arange(len(views))[:, None], pix] if self.use_photo else None
         terms = {"code": self.cfg.optim.w_code * losses.code_regularizer(code)}
         if mask is not None:
-            # In canonical units (world SDF values are s times canonical ones): a miss costs its
-            # distance, a false hit at most the margin, so the balance must not depend on the
-            # size of COLMAP's world. (On the demo, s = 3, the scale still drifts up: 2.98 to 3.2.)
+            # In canonical units (world SDF values are s times canonical ones), so the margin's
+            # weight does not depend on the size of COLMAP's world. A miss costs its distance,
+            # a false hit the margin plus its depth (render's ``background``).
             s = sim.scale.detach()
             terms["silhouette"] = self.cfg.optim.w_sil * losses.silhouette_loss(out, mask, margin=1e-2 * s) / s
         if depth is not None:

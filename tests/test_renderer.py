@@ -180,6 +180,52 @@ def test_silhouette_loss_pulls_toward_the_target_mask():
     assert large.radius.grad > 0
 
 
+def test_background_hits_report_the_deepest_sdf_along_the_ray():
+    """Closed form: along a ray through a sphere, the smallest f is (the ray's distance from
+    the centre) - r, at the centre's foot; its gradient in the centre is minus the unit vector
+    from the centre to that foot."""
+    center = torch.tensor([0.05, -0.1, 0.0])
+    sphere = A.Sphere(0.5, center.tolist())
+    cams = front_camera((24, 32))
+    out = dc.render(sphere, cams, dc.TracerConfig.preset("dist"), background=torch.ones(1, 24, 32, dtype=torch.bool))
+    o, d, _ = cams.rays()
+    o, d = o.reshape(1, 24, 32, 3).double(), d.reshape(1, 24, 32, 3).double()
+    foot = o + ((center.double() - o) * d).sum(-1, keepdim=True) * d
+    deepest = (foot - center.double()).norm(dim=-1) - 0.5
+    h = out.hit
+    assert h.sum() > 100
+    # A sampled minimum is never below the true one, and above it by at most half the local
+    # sample spacing (|t - t_foot| where the chord passes near the centre: ~0.05 / 2 there).
+    err = out.min_sdf[h].double() - deepest[h]
+    assert err.min() >= -1e-5 and err.max() < 0.03 and err.median() < 2e-3
+    out.min_sdf[h].sum().backward()
+    u = (foot - center.double()) / (foot - center.double()).norm(dim=-1, keepdim=True)
+    torch.testing.assert_close(sphere.center.grad.double(), -u[h].sum(0), atol=0.05 * h.sum().item() ** 0.5, rtol=0.02)
+    # Without background pixels, hits keep their surface value (~0).
+    with torch.no_grad():
+        plain = dc.render(sphere, cams, dc.TracerConfig.preset("dist"))
+    assert plain.min_sdf[plain.hit].abs().max() < 1e-3
+
+
+def test_silhouette_gradient_lifts_a_plate_seen_from_above_toward_its_mask():
+    """A plate (a wing) seen from 30 degrees above, wider than its mask and 0.08 below it:
+    descent must raise it. With f at the surface point the false hits on its top push it
+    down instead (the plane prior's failure: the gradient in height had the wrong sign)."""
+    eyes = [[2 * math.cos(a) * math.cos(0.52), 2 * math.sin(0.52), 2 * math.sin(a) * math.cos(0.52)]
+            for a in (0.3, 1.9, 3.5, 5.1)]
+    cams = dc.Camera.look_at(eyes, [0, 0, 0], [0, 1, 0], (40.0, 40.0, 16.0, 12.0), (24, 32))
+    with torch.no_grad():
+        target = dc.render(A.Plate(0.04, (0.45, 0.25), (0.0, 0.08, 0.0), normal_axis=1), cams).hit
+    grad_y = {}
+    for name, background in (("deepest", ~target), ("surface", None)):
+        plate = A.Plate(0.04, (0.6, 0.25), (0.0, 0.0, 0.0), normal_axis=1)
+        loss = losses.silhouette_loss(dc.render(plate, cams, background=background), target)
+        loss.backward()
+        assert loss > 0
+        grad_y[name] = plate.center.grad[1].item()
+    assert grad_y["deepest"] < 0 < grad_y["surface"]
+
+
 # ---- hard cases: finite everywhere and right where a closed form exists ------------------------
 
 def _cam_at(z, size=(24, 32), f=None):

@@ -21,12 +21,12 @@ samples:
   seed: 0
   surface_resolution: 128
 training:
-  epochs: 300                  # 500 for chair; 300 fits four priors into one session of 2 cores
+  epochs: 500                  # 300 underfit (train-code median 13.4, held-out 2.41)
   scenes_per_batch: 16
   samples_per_scene: 2048
   lr_decoder: 5.0e-4
   lr_codes: 1.0e-3
-  lr_halve_every: 75
+  lr_halve_every: 125
   clamp: 0.1
   code_reg: 1.0e-4
   code_reg_ramp: 25
