@@ -49,8 +49,8 @@ class RenderOutput:
     depth: torch.Tensor  # z-depth in the camera frame; 0 where nothing was hit
     hit: torch.Tensor  # bool
     normal: torch.Tensor  # [..., 3] world-frame unit normals; 0 where nothing was hit
-    min_abs_sdf: torch.Tensor  # |min_sdf|
-    min_sdf: torch.Tensor  # signed f at the smallest-|f| point of each ray (silhouette)
+    min_abs_sdf: torch.Tensor  # smallest |f| along each ray (a hit's surface value)
+    min_sdf: torch.Tensor  # signed f there; a ``background`` hit: the deepest f (silhouette)
     points: torch.Tensor  # [..., 3] world surface points (differentiable); 0 where missed
     dist: torch.Tensor  # distance along the ray; 0 where missed
     stats: RenderStats
@@ -97,6 +97,7 @@ def render(field, cams: Camera, cfg: TracerConfig | None = None, uv: torch.Tenso
     t = torch.zeros(N, dtype=dtype, device=o.device)
     nrm = torch.zeros(N, 3, dtype=dtype, device=o.device)
     min_sdf = torch.zeros(N, dtype=dtype, device=o.device)
+    deep = None  # (indices, values): the background hits' deepest f
 
     with torch.enable_grad():
         if h.numel() and (normals or want_grad or silhouette):
@@ -104,13 +105,13 @@ def render(field, cams: Camera, cfg: TracerConfig | None = None, uv: torch.Tenso
             queries += n
             t = t.index_put((h,), th)
             nrm = nrm.index_put((h,), safe_normalize(g))
+            min_sdf = min_sdf.index_put((h,), f0)
             if silhouette and background is not None and cfg.interior_samples > 0:
                 bg = background.reshape(-1).to(hit.device)[h].nonzero()[:, 0]
                 if bg.numel():
                     fd, n = _deepest_sdf(field, o[h[bg]], d[h[bg]], th[bg].detach(), cfg)
                     queries += n
-                    f0 = f0.index_put((bg,), torch.where(fd.detach() < f0[bg].detach(), fd, f0[bg]))
-            min_sdf = min_sdf.index_put((h,), f0)
+                    deep = h[bg], torch.where(fd.detach() < f0[bg].detach(), fd, f0[bg])
         elif h.numel():
             t = t.index_put((h,), t0[h])
 
@@ -125,6 +126,7 @@ def render(field, cams: Camera, cfg: TracerConfig | None = None, uv: torch.Tenso
 
     if not want_grad:
         t, nrm, min_sdf = t.detach(), nrm.detach(), min_sdf.detach()
+        deep = None if deep is None else (deep[0], deep[1].detach())
     hf = hit.to(dtype)
     pts = (o + t[:, None] * d) * hf[:, None]
     out = RenderOutput(
@@ -132,7 +134,7 @@ def render(field, cams: Camera, cfg: TracerConfig | None = None, uv: torch.Tenso
         hit=hit.reshape(shape),
         normal=nrm.reshape(*shape, 3),
         min_abs_sdf=min_sdf.abs().reshape(shape),
-        min_sdf=min_sdf.reshape(shape),
+        min_sdf=(min_sdf if deep is None else min_sdf.index_put((deep[0],), deep[1])).reshape(shape),
         points=pts.reshape(*shape, 3),
         dist=t.reshape(shape),
         stats=None,

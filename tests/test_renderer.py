@@ -201,10 +201,13 @@ def test_background_hits_report_the_deepest_sdf_along_the_ray():
     out.min_sdf[h].sum().backward()
     u = (foot - center.double()) / (foot - center.double()).norm(dim=-1, keepdim=True)
     torch.testing.assert_close(sphere.center.grad.double(), -u[h].sum(0), atol=0.05 * h.sum().item() ** 0.5, rtol=0.02)
-    # Without background pixels, hits keep their surface value (~0).
+    # min_abs_sdf stays the smallest |f| (the surface value), misses keep theirs, and without
+    # background pixels hits keep their surface value in min_sdf too.
+    assert out.min_abs_sdf[h].max() < 1e-3
     with torch.no_grad():
         plain = dc.render(sphere, cams, dc.TracerConfig.preset("dist"))
     assert plain.min_sdf[plain.hit].abs().max() < 1e-3
+    torch.testing.assert_close(out.min_sdf[~h].detach(), plain.min_sdf[~h])
 
 
 def test_silhouette_gradient_lifts_a_plate_seen_from_above_toward_its_mask():
