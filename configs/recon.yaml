@@ -37,7 +37,7 @@ optim:
   boundary_frac: 0.5  # of those, drawn from a band around the mask outline
   image_side: 64      # whole-image mode, the final IoU and the previews
   lr_code: 0.01
-  lr_sim: 0.001
+  lr_sim: 0.003       # chair 10000, true cameras: 0.001 left 0.016 of translation error (z), 0.003 0.005
   lr_final: 0.1       # cosine decay of both rates to this fraction at the last step
   w_sil: 1.0
   w_depth: 1.0
@@ -52,7 +52,8 @@ optim:
   restart_iters: 10
   restart_sigma: 0.05
   ckpt_every: 10
-  keep_best: true     # keep the checkpointed state with the best silhouette IoU on val_views
+  keep_best: true     # fall back to the best checkpointed state when the last one's IoU on
+  keep_best_margin: 0.02  # val_views is lower by more than this
   val_views: 8
   preview_every: 50
 export:

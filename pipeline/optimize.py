@@ -17,10 +17,12 @@ go to ``optim/cameras.json``. Restarts: the mean code and ``restarts`` random co
 
 A checkpoint every ``ckpt_every`` steps holds everything the loop needs (code, similarity,
 camera updates, Adam moments, the view sampler's state), so a killed run resumes and ends
-where an uninterrupted one would. With ``keep_best``, the state kept is the checkpointed one
-(or the start) whose silhouette IoU over ``val_views`` fixed whole views is highest: where
-the prior cannot explain the masks, the loss kept falling while the IoU fell (the demo's
-armchair: 0.56 to 0.30). Writes ``optim/ckpt.pt``, ``optim/log.csv``, ``optim/result.json``,
+where an uninterrupted one would. With ``keep_best``, the last state gives way to the
+checkpointed one (or the start) with the highest silhouette IoU over ``val_views`` fixed
+whole views when that beats the last one's by more than ``keep_best_margin``: a guard against
+a fit that runs away (the demo's armchair, before the deepest-f silhouette: IoU 0.56 to 0.30),
+not a selector, since IoUs at ``image_side`` differ by ~0.01 between equally good states (chair
+10000: kept step 50 at 0.803 over the last at 0.792 turned Chamfer x1000 1.01 into 1.51). Writes ``optim/ckpt.pt``, ``optim/log.csv``, ``optim/result.json``,
 ``optim/previews/``.
 """
 from __future__ import annotations
@@ -331,8 +333,12 @@ def run(cfg, workdir: Path, progress=None) -> dict:
         w = csv.DictWriter(f, fieldnames=list(dict.fromkeys(k for r in rows for k in r)))  # val_iou: checkpoint rows only
         w.writeheader()
         w.writerows(rows)
-    if cfg.optim.keep_best and best is not None and best["it"] != cfg.optim.iters:
-        _restore(best, code, sim, delta)  # a later iterate fitted the masks worse: keep the best one
+    last_iou = rows[-1].get("val_iou") if rows else None
+    kept = cfg.optim.iters
+    if (cfg.optim.keep_best and best is not None and last_iou is not None
+            and best["val_iou"] > last_iou + cfg.optim.keep_best_margin):
+        _restore(best, code, sim, delta)  # the fit ran away from the masks: keep the best state
+        kept = best["it"]
     with torch.no_grad():
         final_iou = np.mean([prob.loss(code, sim, torch.tensor([v]), delta=delta)[2] for v in range(prob.cams.B)]) if prob.masks is not None else None
     result = {"code": code.detach().tolist(),
@@ -340,8 +346,8 @@ def run(cfg, workdir: Path, progress=None) -> dict:
               "iters": cfg.optim.iters, "final_loss": rows[-1]["loss"] if rows else None,
               "mean_iou_all_views": None if final_iou is None else float(final_iou),
               "used_depth": prob.use_depth, "restart_losses": restart_scores,
-              "kept_iter": best["it"] if cfg.optim.keep_best and best is not None else cfg.optim.iters,
-              "kept_val_iou": None if best is None else best["val_iou"]}
+              "kept_iter": kept, "last_val_iou": last_iou,
+              "kept_val_iou": last_iou if kept == cfg.optim.iters else best["val_iou"]}
     if delta is not None:
         result["camera_updates"] = {"names": prob.names, "delta": delta.detach().tolist(),
                                     "max_rotation_deg": float(delta[:, :3].norm(dim=1).max().rad2deg()),

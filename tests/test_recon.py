@@ -60,7 +60,11 @@ def test_end_to_end_report_and_rerun_skips(scene, tmp_path):
     res = json.loads((work / "optim" / "result.json").read_text())
     log = list(csv.DictReader(open(work / "optim" / "log.csv")))
     val = [float(r["val_iou"]) for r in log if r.get("val_iou")]
-    assert val and res["kept_val_iou"] >= max(val) - 1e-9 and res["kept_iter"] in (0, 6)  # the start or the end
+    assert val and res["last_val_iou"] == val[-1]
+    if res["kept_iter"] == 6:  # the last state, unless a checkpoint (or the start) beat it by the margin
+        assert res["kept_val_iou"] == val[-1] and max(val) <= val[-1] + 0.02 + 1e-9
+    else:
+        assert res["kept_val_iou"] >= max(val) and res["kept_val_iou"] > val[-1] + 0.02
     init = json.loads((work / "init.json").read_text())
     assert len(init["hypotheses"]) == 2 + 2  # two headings, one refinement round of two
     r2 = _cli(src, f"prior_dir={prior}", f"workdir={work}", *FAST)
