@@ -35,12 +35,12 @@ prior:
     seed: 0
     surface_resolution: 128
   training:
-    epochs: 300
+    epochs: 500
     scenes_per_batch: 16
     samples_per_scene: 2048
     lr_decoder: 0.0005
     lr_codes: 0.001
-    lr_halve_every: 75
+    lr_halve_every: 125
     clamp: 0.1
     code_reg: 0.0001
     code_reg_ramp: 25
@@ -66,6 +66,6 @@ prior:
     resolution: 128
     chamfer_points: 30000
     grid: 8
-out: models/table
+out: outputs/table500
 cache: ~/.cache/dist-recon/sdf_samples
-resume: true
+resume: false
