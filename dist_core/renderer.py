@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import torch
 
 from .camera import Camera
-from .tracer import TracerConfig, ray_sphere, trace
+from .tracer import TracerConfig, _Counter, ray_sphere, trace
 
 
 @dataclass
@@ -97,7 +97,6 @@ def render(field, cams: Camera, cfg: TracerConfig | None = None, uv: torch.Tenso
     t = torch.zeros(N, dtype=dtype, device=o.device)
     nrm = torch.zeros(N, 3, dtype=dtype, device=o.device)
     min_sdf = torch.zeros(N, dtype=dtype, device=o.device)
-    deep = None  # (indices, values): the background hits' deepest f
 
     with torch.enable_grad():
         if h.numel() and (normals or want_grad or silhouette):
@@ -106,12 +105,6 @@ def render(field, cams: Camera, cfg: TracerConfig | None = None, uv: torch.Tenso
             t = t.index_put((h,), th)
             nrm = nrm.index_put((h,), safe_normalize(g))
             min_sdf = min_sdf.index_put((h,), f0)
-            if silhouette and background is not None and cfg.interior_samples > 0:
-                bg = background.reshape(-1).to(hit.device)[h].nonzero()[:, 0]
-                if bg.numel():
-                    fd, n = _deepest_sdf(field, o[h[bg]], d[h[bg]], th[bg].detach(), cfg)
-                    queries += n
-                    deep = h[bg], torch.where(fd.detach() < f0[bg].detach(), fd, f0[bg])
         elif h.numel():
             t = t.index_put((h,), t0[h])
 
@@ -124,9 +117,16 @@ def render(field, cams: Camera, cfg: TracerConfig | None = None, uv: torch.Tenso
             else:
                 min_sdf = min_sdf.index_put((m,), res.abs_min[m].to(dtype))
 
+        sil = min_sdf  # min_abs_sdf keeps the surface values; the background hits' deepest f goes here
+        if silhouette and background is not None and cfg.interior_samples > 0 and h.numel():
+            bg = h[background.reshape(-1).to(hit.device)[h]]
+            if bg.numel():
+                fd, n = _deepest_sdf(field, o[bg], d[bg], t[bg].detach(), cfg)
+                queries += n
+                sil = min_sdf.index_put((bg,), torch.where(fd.detach() < min_sdf[bg].detach(), fd, min_sdf[bg]))
+
     if not want_grad:
-        t, nrm, min_sdf = t.detach(), nrm.detach(), min_sdf.detach()
-        deep = None if deep is None else (deep[0], deep[1].detach())
+        t, nrm, min_sdf, sil = t.detach(), nrm.detach(), min_sdf.detach(), sil.detach()
     hf = hit.to(dtype)
     pts = (o + t[:, None] * d) * hf[:, None]
     out = RenderOutput(
@@ -134,7 +134,7 @@ def render(field, cams: Camera, cfg: TracerConfig | None = None, uv: torch.Tenso
         hit=hit.reshape(shape),
         normal=nrm.reshape(*shape, 3),
         min_abs_sdf=min_sdf.abs().reshape(shape),
-        min_sdf=(min_sdf if deep is None else min_sdf.index_put((deep[0],), deep[1])).reshape(shape),
+        min_sdf=sil.reshape(shape),
         points=pts.reshape(*shape, 3),
         dist=t.reshape(shape),
         stats=None,
@@ -223,11 +223,12 @@ def _deepest_sdf(field, o, d, t_hit, cfg: TracerConfig):
     # (thin parts: a wing, a chair's back), the last ones far apart across the sphere.
     s = (torch.arange(1, k + 1, dtype=o.dtype, device=o.device) / k) ** 2
     ts = t_hit[:, None] + (t_far - t_hit).clamp_min(0)[:, None] * s
+    F = _Counter(field, cfg.chunk)  # the march's chunked evaluation: M * k points can be many
     with torch.no_grad():
         xs = o.detach()[:, None] + ts[..., None] * d.detach()[:, None]
-        fs = field(xs.reshape(-1, 3)).reshape(ts.shape).to(o.dtype)
+        fs = F(xs.reshape(-1, 3)).reshape(ts.shape)
     tj = ts.gather(1, fs.argmin(1, keepdim=True))[:, 0]
-    return field(o + tj[:, None] * d).to(o.dtype), o.shape[0] * (k + 1)
+    return field(o + tj[:, None] * d).to(o.dtype), F.n + o.shape[0]
 
 
 def _miss_sdf(field, o, d, t_min, cfg: TracerConfig):
