@@ -27,6 +27,7 @@ test-all: setup
 
 bench: setup
 	$(VENV)/bin/dist-bench renderer --out bench_out
+	$(VENV)/bin/dist-bench silhouette --out bench_out
 
 demo: setup
 	@if [ -f models/chair/specs.json ]; then \

@@ -2,13 +2,21 @@
 
     dist-bench renderer [--prior DIR] [--size N] [--out DIR] [--repeats K]
 
-reproduces DIST's feedforward table with our tracer: one row per schedule (naive, parallel,
+    dist-bench silhouette [--prior DIR] [--size N] [--out DIR] [--repeats K]
+
+``renderer`` reproduces DIST's feedforward table with our tracer: one row per schedule (naive, parallel,
 +dynamic, +aggressive, +coarse-to-fine at 50 and 100 steps, and our ``fast`` preset), with
 queries (points the march evaluated: DIST's #query), seconds (median over repeats, one
 process, rows timed side by side), and the depth error and silhouette IoU against a
 converged reference render (1000 plain steps, threshold 1e-6). The scene is a DeepSDF
 decoder of the paper's size (8x512, code 256) fitted to the analytic chair (cached after the
 first run), or a prior given with --prior.
+
+``silhouette`` prices the silhouette loss's deepest-f samples: the scene rendered with the
+``fast`` preset (optimize's) against masks of the same scene 8% smaller and shifted, as in a
+fit in progress; per number of interior samples (0: the surface value at background hits),
+the field queries, the seconds of a forward and backward pass (median), and the share of
+pixels that are background hits.
 """
 from __future__ import annotations
 
@@ -41,15 +49,15 @@ LONG_RENDER = 30.0  # seconds
 CACHE = Path(os.environ.get("DIST_RECON_CACHE", Path.home() / ".cache" / "dist-recon"))
 
 
-def scene_camera(size: int, view: int = 0) -> dc.Camera:
-    """A three-quarter view of the unit sphere filling the frame (the paper renders one view)."""
-    az = math.radians(35 + 60 * view)
-    el = math.radians(20)
-    dist = 2.2
-    eye = [dist * math.cos(el) * math.sin(az), dist * math.sin(el), dist * math.cos(el) * math.cos(az)]
+def scene_camera(size: int, views: tuple[int, ...] = (0,)) -> dc.Camera:
+    """Three-quarter views (60 degrees apart) of the unit sphere filling the frame; the
+    feedforward table renders one, as the paper does."""
+    el, dist = math.radians(20), 2.2
+    eyes = [[dist * math.cos(el) * math.sin(math.radians(35 + 60 * v)), dist * math.sin(el),
+             dist * math.cos(el) * math.cos(math.radians(35 + 60 * v))] for v in views]
     half = math.asin(1.0 / dist)  # the bounding sphere just fits
     f = 0.5 * size / math.tan(half)
-    return dc.Camera.look_at([eye], [0, 0, 0], [0, 1, 0], (f, f, size / 2, size / 2), (size, size))
+    return dc.Camera.look_at(eyes, [0, 0, 0], [0, 1, 0], (f, f, size / 2, size / 2), (size, size))
 
 
 def load_scene(prior: str | None, console) -> tuple[dc.Field, str]:
@@ -192,6 +200,73 @@ def renderer_main(args) -> int:
     return 0
 
 
+SIL_SAMPLES = (0, 8, 16, 32)  # interior samples per background hit; 32 is the shipped default
+
+
+def silhouette_rows(field, size: int, repeats: int, console) -> list[dict]:
+    """Queries and seconds of one silhouette-loss step per ``SIL_SAMPLES`` setting, on three
+    views of ``field`` against the masks of its 0.92x copy moved 0.04 along x."""
+    from dist_core import losses
+
+    cams = scene_camera(size, (0, 1, 2))
+    target = dc.SimilarityField(field, dc.Sim3.from_matrix(0.92, torch.eye(3), torch.tensor([0.04, 0.0, 0.0])))
+    mask = _render(target, cams, dc.TracerConfig.preset("fast")).hit
+    params = [p for p in field.parameters() if p.requires_grad]
+    dc.render(field, cams, dc.TracerConfig.preset("fast"), normals=False, background=~mask)  # warm-up, untimed
+    rows = []
+    for k in SIL_SAMPLES:
+        cfg = dc.TracerConfig.preset("fast", interior_samples=k)
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            out = dc.render(field, cams, cfg, normals=False, background=~mask)
+            loss = losses.silhouette_loss(out, mask)
+            grads = torch.autograd.grad(loss, params, allow_unused=True) if params else ()
+            times.append(time.perf_counter() - t0)
+        del grads
+        false_hits = int((out.hit & ~mask).sum())
+        rows.append({"interior_samples": k, "size": size, "views": cams.B, "queries": out.stats.queries,
+                     "seconds_median": round(statistics.median(times), 4), "background_hits": false_hits,
+                     "false_hit_share": round(false_hits / mask.numel(), 4)})
+    base = rows[0]["queries"]
+    for r in rows:
+        r["queries_vs_surface"] = round(r["queries"] / base, 3)
+        console.print(f"  interior samples {r['interior_samples']:>2}: {r['queries']:>9,} queries "
+                      f"({r['queries_vs_surface']:.3f}x)  {r['seconds_median']:.3f} s  false hits {r['false_hit_share']:.3f}")
+    return rows
+
+
+def silhouette_main(args) -> int:
+    from rich.console import Console
+
+    console = Console(stderr=True)
+    torch.set_num_threads(args.threads or os.cpu_count() or 1)
+    if args.prior and not (Path(args.prior) / "specs.json").exists():
+        console.print(f"[red]error:[/] {args.prior}: not a prior folder (no specs.json)")
+        return 2
+    field, scene = load_scene(args.prior, console)
+    rows = silhouette_rows(field, args.size or 128, args.repeats, console)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    cols = list(rows[0])
+    with open(out / "silhouette.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=cols)
+        w.writeheader()
+        w.writerows(rows)
+    lines = ["# Silhouette loss: what the deepest-f samples cost\n",
+             f"Scene: {scene}; {rows[0]['views']} views at {rows[0]['size']} px, `fast` preset, against masks of the "
+             f"scene 0.92x smaller and shifted 0.04 (a fit in progress). CPU threads: {torch.get_num_threads()}; "
+             "seconds: median forward + backward of the loss. 0 interior samples: background hits score "
+             "their surface value (DIST's loss as written).\n",
+             "| interior samples | queries | vs surface value | seconds | background hits (share of pixels) |",
+             "|---|---|---|---|---|"]
+    lines += [f"| {r['interior_samples']} | {r['queries']:,} | {r['queries_vs_surface']:.3f}x | {r['seconds_median']} | "
+              f"{r['false_hit_share']:.3f} |" for r in rows]
+    (out / "silhouette.md").write_text("\n".join(lines) + "\n")
+    console.print(f"wrote {out / 'silhouette.csv'}, silhouette.md")
+    return 0
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="dist-bench", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -202,8 +277,14 @@ def main(argv=None) -> int:
     r.add_argument("--repeats", type=int, default=3, help="timed renders per row (median reported)")
     r.add_argument("--threads", type=int, help="torch CPU threads (default: all cores; on a busy machine use 1: "
                                                "spinning intra-op threads slow down many times under contention)")
+    sl = sub.add_parser("silhouette", help="the silhouette loss's deepest-f samples: queries and seconds")
+    sl.add_argument("--prior", help="a prior folder in DeepSDF's layout (default: the fitted chair decoder)")
+    sl.add_argument("--size", type=int, help="image size (default: 128)")
+    sl.add_argument("--out", default="bench_out", help="output folder (default: bench_out)")
+    sl.add_argument("--repeats", type=int, default=3, help="timed steps per row (median reported)")
+    sl.add_argument("--threads", type=int, help="torch CPU threads (default: all cores)")
     args = p.parse_args(argv)
-    return renderer_main(args)
+    return renderer_main(args) if args.cmd == "renderer" else silhouette_main(args)
 
 
 if __name__ == "__main__":

@@ -128,7 +128,9 @@ def visibility_agreement(shape, n: int = 8000, seed: int = 0, rays: int = 64,
     (a point is inside when at most ``inside_below`` of ``rays`` random rays escape).
 
     Returns {"agree": all samples, "agree_decisive": samples where the vote is clear (no ray
-    escapes, or at least ``decisive_above`` do), "decisive": their share}.
+    escapes, or at least ``decisive_above`` do), "decisive": their share, "win_inside_vote_outside":
+    the share of samples inside by winding number that the vote puts outside (points in a shell
+    with an opening, such as a seat open underneath, which some rays leave through)}.
     """
     from pipeline.shapes.winding import inside, visibility_outside
 
@@ -138,8 +140,10 @@ def visibility_agreement(shape, n: int = 8000, seed: int = 0, rays: int = 64,
     win = inside(shape.verts, shape.faces, p, shape.labels)
     esc = visibility_outside(shape.verts, shape.faces, p, n_rays=rays, seed=seed + 1)
     dec = (esc == 0) | (esc >= decisive_above)
-    return {"agree": float(((esc <= inside_below) == win).mean()),
-            "agree_decisive": float(((esc[dec] == 0) == win[dec]).mean()), "decisive": float(dec.mean())}
+    vote = esc <= inside_below
+    return {"agree": float((vote == win).mean()),
+            "agree_decisive": float(((esc[dec] == 0) == win[dec]).mean()), "decisive": float(dec.mean()),
+            "win_inside_vote_outside": float((win & ~vote).mean())}
 
 
 def _check_signs(args) -> None:
@@ -147,24 +151,24 @@ def _check_signs(args) -> None:
     from pipeline.shapes import procedural
     from pipeline.shapes.meshes import list_meshes, load_shape
 
-    print("| shape | reference | agree | agree (decisive votes) | decisive share |")
-    print("|---|---|---|---|---|")
+    print("| shape | reference | agree | agree (decisive votes) | decisive share | inside by winding, outside by vote |")
+    print("|---|---|---|---|---|---|")
     for cat in procedural.CATEGORIES:
         v, f = procedural.make(cat, 0).mesh(128)
         print(f"| {cat}-00000, 10% of faces removed | closed mesh (exact) | "
-              f"{holed_agreement(v, f, n=args.n):.4f} | | |")
+              f"{holed_agreement(v, f, n=args.n):.4f} | | | |")
     rows = []
     for folder in args.real:
         for path in list_meshes(folder):
             r = visibility_agreement(load_shape(path, "real"), n=args.n)
             rows.append(r)
             print(f"| {Path(folder).name}/{path.stem} | visibility vote | {r['agree']:.4f} | "
-                  f"{r['agree_decisive']:.4f} | {r['decisive']:.3f} |")
+                  f"{r['agree_decisive']:.4f} | {r['decisive']:.3f} | {r['win_inside_vote_outside']:.4f} |")
     if rows:
         m = {k: np.mean([r[k] for r in rows]) for k in rows[0]}
         md = np.median([r["agree"] for r in rows])
         print(f"| {len(rows)} real meshes: mean (median) | visibility vote | {m['agree']:.4f} ({md:.4f}) | "
-              f"{m['agree_decisive']:.4f} | {m['decisive']:.3f} |")
+              f"{m['agree_decisive']:.4f} | {m['decisive']:.3f} | {m['win_inside_vote_outside']:.4f} |")
 
 
 def main(argv: list[str] | None = None) -> None:

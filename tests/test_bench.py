@@ -1,4 +1,4 @@
-"""dist-bench renderer end to end on a tiny prior: the contract columns and rows, and sane values."""
+"""dist-bench renderer and silhouette end to end on a tiny prior: the contract columns and rows, and sane values."""
 import csv
 
 from pipeline import bench
@@ -24,3 +24,20 @@ def test_renderer_bench_writes_the_table(tmp_path):
 
 def test_bench_rejects_a_folder_that_is_not_a_prior(tmp_path):
     assert bench.main(["renderer", "--prior", str(tmp_path), "--out", str(tmp_path / "o")]) == 2
+
+
+def test_silhouette_bench_counts_the_deepest_f_samples_exactly(tmp_path):
+    dec, code = _fitted_small_decoder()
+    dec.save(tmp_path / "prior", codes=code[None])
+    out = tmp_path / "out"
+    assert bench.main(["silhouette", "--prior", str(tmp_path / "prior"), "--size", "24", "--repeats", "1",
+                       "--out", str(out), "--threads", "1"]) == 0
+    rows = list(csv.DictReader(open(out / "silhouette.csv")))
+    assert [int(r["interior_samples"]) for r in rows] == list(bench.SIL_SAMPLES)
+    n_bg = int(rows[0]["background_hits"])
+    assert n_bg > 0 and all(int(r["background_hits"]) == n_bg for r in rows)  # the march is the same
+    q0 = int(rows[0]["queries"])
+    for r in rows:  # k samples per background hit plus the differentiable one at the deepest
+        k = int(r["interior_samples"])
+        assert int(r["queries"]) - q0 == (n_bg * (k + 1) if k else 0)
+    assert (out / "silhouette.md").read_text().count("\n|") >= len(rows) + 1

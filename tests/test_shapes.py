@@ -173,6 +173,15 @@ def test_real_mesh_signs_agree_with_visibility():
     assert back[:, 2].mean() < -0.2
 
 
+@pytest.mark.skipif(not REAL.is_dir(), reason="../shared/data not here")
+def test_the_worst_real_mesh_disagrees_only_where_the_vote_sees_through_an_opening():
+    # ChairArms6's seat is a shell open underneath: inside by winding number, while some of
+    # the vote's rays leave through the opening. (README: the sign table.)
+    r = sdf_samples.visibility_agreement(load_shape(REAL / "chairs" / "ChairArms6.obj", "chair"), n=3000)
+    assert r["agree"] < 0.95 and r["agree_decisive"] > 0.99
+    assert r["win_inside_vote_outside"] >= 0.95 * (1 - r["agree"])
+
+
 # -- sample files -----------------------------------------------------------------------------
 
 def test_sample_files_have_the_deepsdf_layout(tmp_path):
