@@ -52,9 +52,10 @@ optim:
   restart_iters: 10
   restart_sigma: 0.05
   ckpt_every: 10
-  keep_best: true     # fall back to the best checkpointed state when the last one's IoU on
+  keep_best: true     # fall back to the best validated state when the last one's IoU on
   keep_best_margin: 0.02  # val_views is lower by more than this
   val_views: 8
+  val_every: 30       # steps between those validations (8 whole views: ~1.3 steps' time each)
   preview_every: 50
 export:
   resolution: 128

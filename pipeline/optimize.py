@@ -18,9 +18,9 @@ go to ``optim/cameras.json``. Restarts: the mean code and ``restarts`` random co
 A checkpoint every ``ckpt_every`` steps holds everything the loop needs (code, similarity,
 camera updates, Adam moments, the view sampler's state), so a killed run resumes and ends
 where an uninterrupted one would. With ``keep_best``, the last state gives way to the
-checkpointed one (or the start) with the highest silhouette IoU over ``val_views`` fixed
-whole views when that beats the last one's by more than ``keep_best_margin``: a guard against
-a fit that runs away (the demo's armchair, before the deepest-f silhouette: IoU 0.56 to 0.30),
+validated one (every ``val_every`` steps, and the start) with the highest silhouette IoU
+over ``val_views`` fixed whole views when that beats the last one's by more than
+``keep_best_margin``: a guard against a fit that runs away (the demo's armchair, before the deepest-f silhouette: IoU 0.56 to 0.30),
 not a selector, since IoUs at ``image_side`` differ by ~0.01 between equally good states (chair
 10000: kept step 50 at 0.803 over the last at 0.792 turned Chamfer x1000 1.01 into 1.51).
 Writes ``optim/ckpt.pt``, ``optim/log.csv``, ``optim/result.json``, ``optim/previews/``.
@@ -215,15 +215,29 @@ def _restore(state: dict, code, sim, delta) -> None:
         delta.data.copy_(state["delta"])
 
 
+def view_overlaps(prob: "Problem", code, sim, delta, views, chunk: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """Silhouette intersection and union pixel counts [V], [V] of each of ``views`` rendered
+    whole at ``image_side`` (``chunk`` views per render; the march's hits only)."""
+    inter, union = [], []
+    with torch.no_grad():
+        wf = prob.field(code, sim)
+        for c in torch.as_tensor(views).split(chunk):
+            hit = dc.render(wf, prob.views(prob.cams, c, delta), wf.bounded(prob.rcfg), silhouette=False,
+                            normals=False).hit.flatten(1)
+            m = prob.masks[c].flatten(1)
+            inter.append((hit & m).sum(1))
+            union.append((hit | m).sum(1))
+    return torch.cat(inter).double().numpy(), torch.cat(union).double().numpy()
+
+
 def _snapshot(prob: "Problem", code, sim, delta, it: int) -> dict | None:
     """The state at step ``it`` with its silhouette IoU over ``val_views`` whole views (the
-    same views each time, at ``image_side``); None without masks."""
+    same views each time, at ``image_side``; pixels pooled over the views); None without masks."""
     if prob.masks is None:
         return None
-    views = torch.tensor(np.linspace(0, prob.cams.B - 1, min(prob.cams.B, prob.cfg.optim.val_views)).round().astype(int))
-    with torch.no_grad():
-        iou = prob.loss(code, sim, views, delta=delta)[2]
-    return {"it": it, "val_iou": iou, **_state(code, sim, delta)}
+    views = np.linspace(0, prob.cams.B - 1, min(prob.cams.B, prob.cfg.optim.val_views)).round().astype(int)
+    inter, union = view_overlaps(prob, code, sim, delta, views)
+    return {"it": it, "val_iou": float(inter.sum() / max(union.sum(), 1)), **_state(code, sim, delta)}
 
 
 def _write_cameras(src: Path, dst: Path, cams: dc.Camera) -> None:
@@ -320,12 +334,14 @@ def run(cfg, workdir: Path, progress=None) -> dict:
             progress(it + 1, cfg.optim.iters, rows[-1])
         if (it + 1) % cfg.optim.preview_every == 0 or it + 1 == cfg.optim.iters:
             _preview(prob, code, sim, frames_dir, out / "previews" / f"iter_{it + 1:04d}.png")
-        if (it + 1) % cfg.optim.ckpt_every == 0 or it + 1 == cfg.optim.iters:
+        last = it + 1 == cfg.optim.iters
+        if (it + 1) % cfg.optim.val_every == 0 or last:
             now = _snapshot(prob, code, sim, delta, it + 1)
             if now is not None:
                 rows[-1]["val_iou"] = now["val_iou"]
                 if now["val_iou"] >= best["val_iou"]:
                     best = now
+        if (it + 1) % cfg.optim.ckpt_every == 0 or last:
             _save(ckpt_path, {"key": key, "layout": CKPT_LAYOUT, "it": it + 1, "state": _state(code, sim, delta),
                               "best": best, "opt": opt.state_dict(), "rng": rng.bit_generator.state, "rows": rows,
                               "restart_scores": restart_scores, "elapsed": elapsed + time.perf_counter() - t0})
@@ -340,7 +356,11 @@ def run(cfg, workdir: Path, progress=None) -> dict:
         _restore(best, code, sim, delta)  # the fit ran away from the masks: keep the best state
         kept = best["it"]
     with torch.no_grad():
-        final_iou = np.mean([prob.loss(code, sim, torch.tensor([v]), delta=delta)[2] for v in range(prob.cams.B)]) if prob.masks is not None else None
+        if prob.masks is not None:
+            inter, union = view_overlaps(prob, code, sim, delta, range(prob.cams.B))
+            final_iou = float(np.mean(inter / np.maximum(union, 1)))  # the mean of the views' IoUs
+        else:
+            final_iou = None
     result = {"code": code.detach().tolist(),
               "sim3": {"scale": float(sim.scale), "R": sim.R.detach().tolist(), "t": sim.trans.detach().tolist()},
               "iters": cfg.optim.iters, "final_loss": rows[-1]["loss"] if rows else None,
