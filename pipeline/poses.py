@@ -111,14 +111,26 @@ def run_colmap(cfg, workdir: Path, names: list[str], size: tuple[int, int], K_kn
     K = K_known if K_known is not None else np.array([cfg.poses.focal_prior * max(W, H)] * 2 + [W / 2, H / 2])
     reader = pycolmap.ImageReaderOptions(camera_model="PINHOLE", camera_params=",".join(f"{v:.6f}" for v in K))
     db = col / "database.db"
+    # A fixed seed and one mapping thread: the same frames give the same poses on every run
+    # (with threads, the demo's camera centres moved by ~0.2 units between two runs and its
+    # Chamfer x1000 went from 0.90 to 1.54).
+    pycolmap.set_random_seed(int(cfg.seed))
+    threads = int(cfg.poses.threads)
     opts = pycolmap.IncrementalPipelineOptions(ba_refine_focal_length=K_known is None, ba_refine_principal_point=False,
-                                               ba_refine_extra_params=False)
+                                               ba_refine_extra_params=False, random_seed=int(cfg.seed),
+                                               num_threads=threads)
+    extraction = pycolmap.FeatureExtractionOptions(num_threads=threads)
+    matching = pycolmap.FeatureMatchingOptions(num_threads=threads)
+    verification = pycolmap.TwoViewGeometryOptions()
+    verification.ransac.random_seed = int(cfg.seed)
     with native_output_to(col / "colmap.native.log"):
-        pycolmap.extract_features(db, workdir / "frames", camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader)
+        pycolmap.extract_features(db, workdir / "frames", camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
+                                  extraction_options=extraction)
         if len(names) <= cfg.poses.exhaustive_max:
-            pycolmap.match_exhaustive(db)
+            pycolmap.match_exhaustive(db, matching_options=matching, verification_options=verification)
         else:
-            pycolmap.match_sequential(db, pairing_options=pycolmap.SequentialPairingOptions(overlap=cfg.poses.overlap))
+            pycolmap.match_sequential(db, matching_options=matching, verification_options=verification,
+                                      pairing_options=pycolmap.SequentialPairingOptions(overlap=cfg.poses.overlap))
         models = pycolmap.incremental_mapping(db, workdir / "frames", col / "sparse", options=opts)
     if not models:
         raise InputError(workdir / "colmap", "COLMAP reconstructed no model (too little texture or overlap?)")

@@ -192,3 +192,29 @@ def test_killed_optimize_resumes_to_the_same_result(scene, tmp_path):
     assert [f["name"] for f in refined["frames"]] == [f["name"] for f in given["frames"]]
     moved = max(np.abs(np.array(f["t"]) - np.array(g["t"])).max() for f, g in zip(refined["frames"], given["frames"]))
     assert 0 < moved < 0.1
+
+
+def test_colmap_poses_repeat_exactly_for_the_same_frames(tmp_path):
+    """Seeded, single-threaded COLMAP: two runs on the demo's frames give the same cameras
+    (with COLMAP's threads they differed by up to 0.2 units on this scene)."""
+    from hydra import compose, initialize_config_dir
+
+    from pipeline import CONFIG_DIR, poses
+
+    demo = Path(__file__).parents[1] / "examples" / "demo" / "images"
+    with initialize_config_dir(str(CONFIG_DIR), version_base=None):
+        cfg = compose("recon", overrides=[f"input={demo.parent}", f"workdir={tmp_path}"])
+    frames = sorted(demo.glob("*.png"))[::2]  # 12 of the 24 frames keep the test short
+    size = cv2.imread(str(frames[0])).shape[1::-1]
+    centres = []
+    for k in range(2):
+        wd = tmp_path / f"run{k}"
+        (wd / "frames").mkdir(parents=True)
+        for f in frames:
+            shutil.copy(f, wd / "frames" / f.name)
+        got, pts = poses.run_colmap(cfg, wd, [f.stem for f in frames], size, None)
+        assert len(got) >= 8 and len(pts) > 100
+        centres.append({n: -R.T @ t for n, (K, R, t) in got.items()})
+    assert centres[0].keys() == centres[1].keys()
+    for n in centres[0]:
+        np.testing.assert_array_equal(centres[0][n], centres[1][n])
