@@ -63,6 +63,7 @@ class MeshFolderConfig:
     rotate_y_deg: float = 0.0  # turns the folder's front to +z
     long_axis_x: bool = False  # turn meshes whose z extent exceeds x by 90 degrees (tables)
     validation: list[str] = field(default_factory=list)  # file stems held out of training
+    repeat: int = 1  # times each of its training meshes is drawn per epoch (a few real among many)
 
 
 @dataclass
@@ -179,12 +180,14 @@ class Split:
     train: list
     validation: list
     test: list
+    repeats: list[int] = field(default_factory=list)  # per training shape: draws per epoch
 
 
 def resolve_sources(src: SourceConfig, with_meshes: bool = True) -> Split:
-    train, val, test = [], [], []
+    train, val, test, repeats = [], [], [], []
     if src.procedural:
         train += [make(src.category, s) for s in range(*src.train_seeds)]
+        repeats += [1] * len(train)
         test += [make(src.category, s) for s in range(*src.test_seeds)]
     if with_meshes:
         for m in src.meshes:
@@ -195,10 +198,16 @@ def resolve_sources(src: SourceConfig, with_meshes: bool = True) -> Split:
                 raise ValueError(f"validation meshes not in {m.folder}: {sorted(missing)}")
             for p in paths:
                 shape = load_shape(p, src.category, m.rotate_y_deg, m.long_axis_x)
-                (val if p.stem in held else train).append(shape)
+                if p.stem in held:
+                    val.append(shape)
+                else:
+                    train.append(shape)
+                    repeats.append(m.repeat)
     if not train:
         raise ValueError("no training shapes: enable source.procedural or add source.meshes")
-    return Split(train, val, test)
+    if any(r < 1 for r in repeats):
+        raise ValueError("source.meshes[].repeat must be >= 1")
+    return Split(train, val, test, repeats)
 
 
 # -- training ---------------------------------------------------------------------------------
@@ -347,7 +356,9 @@ def train(cfg: DictConfig | TrainApp, progress: Progress | None = None) -> Train
     old_rows = (out / "log.csv").read_text().splitlines()[1:] if start else []
     losses: list[float] = []
     epoch = start
-    n_batches = -(-len(names) // t.scenes_per_batch)
+    # an epoch draws each shape `repeat` times (DeepSDF: once), in a fresh random order
+    draws = torch.repeat_interleave(torch.arange(len(names)), torch.tensor(split.repeats))
+    n_batches = -(-len(draws) // t.scenes_per_batch)
     with open(out / "log.csv", "w", newline="") as logf:
         log = csv.writer(logf)
         log.writerow(LOG_COLUMNS)
@@ -364,7 +375,7 @@ def train(cfg: DictConfig | TrainApp, progress: Progress | None = None) -> Train
             torch.manual_seed(t.seed * 1_000_003 + epoch)  # dropout masks
             reg_w = t.code_reg * min(1.0, epoch / t.code_reg_ramp)
             tot = np.zeros(3)
-            for scenes in torch.randperm(len(names), generator=gen).split(t.scenes_per_batch):
+            for scenes in draws[torch.randperm(len(draws), generator=gen)].split(t.scenes_per_batch):
                 rows, idx = _batch(pos, neg, scenes, t.samples_per_scene, gen)
                 z = emb(idx)  # [B * S, L]
                 with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):

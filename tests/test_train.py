@@ -180,3 +180,28 @@ def test_shipped_prior_loads_and_its_report_matches_it(name):
     with torch.no_grad():
         f = dec.bind(dec.codes[0])(torch.rand(64, 3) * 2 - 1)
     assert torch.isfinite(f).all()
+
+
+def test_mesh_repeat_draws_a_folder_more_often(tmp_path):
+    """``repeat`` weights a folder's training meshes in each epoch's draws; validation
+    meshes are never drawn; repeat < 1 is an error."""
+    import trimesh
+
+    from pipeline.train import SourceConfig, MeshFolderConfig, resolve_sources
+
+    meshes = tmp_path / "meshes"
+    meshes.mkdir()
+    for i in range(3):
+        trimesh.creation.box((1, 0.5 + 0.3 * i, 0.8)).export(meshes / f"box{i}.ply")
+    src = SourceConfig(category="car", train_seeds=[0, 2], test_seeds=[10000, 10001],
+                       meshes=[MeshFolderConfig(folder=str(meshes), validation=["box2"], repeat=3)])
+    split = resolve_sources(src)
+    assert [s.name for s in split.train] == ["car-00000", "car-00001", "meshes/box0", "meshes/box1"]
+    assert split.repeats == [1, 1, 3, 3] and [s.name for s in split.validation] == ["meshes/box2"]
+    src.meshes[0].repeat = 0
+    with pytest.raises(ValueError, match="repeat"):
+        resolve_sources(src)
+    cfg = compose([*TINY, f"out={tmp_path / 'out'}", f"cache={tmp_path / 'cache'}", "prior.source.train_seeds=[0,2]",
+                   "prior.training.epochs=2", f"prior.source.meshes=[{{folder: {meshes}, validation: [box2], repeat: 3}}]"])
+    assert train(cfg).epoch == 2
+    assert dc.Decoder.load(tmp_path / "out").codes.shape == (4, 8)  # one code per shape, not per draw

@@ -9,6 +9,7 @@ source:
     - folder: ../shared/data/shapes/tables
       long_axis_x: true                      # tables have no front: long side along x
       validation: [Table1, Table11]
+      repeat: 5                              # 6 real among 200 procedural: drawn 5x per epoch
 decoder:                       # sized from the README's accuracy/time table
   code_size: 64
   dims: [192, 192, 192, 192, 192, 192]

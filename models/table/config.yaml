@@ -16,6 +16,7 @@ prior:
       validation:
       - Table1
       - Table11
+      repeat: 5
   decoder:
     code_size: 64
     dims:
@@ -66,6 +67,6 @@ prior:
     resolution: 128
     chamfer_points: 30000
     grid: 8
-out: outputs/table500
+out: /work/table_new
 cache: ~/.cache/dist-recon/sdf_samples
-resume: false
+resume: true

@@ -28,7 +28,8 @@ from .primitives import Parts, rotation
 VARIANTS: dict[str, dict[str, tuple]] = {
     "chair": {"arms": ("none", "open", "panel"), "back": ("solid", "slatted", "rails"),
               "legs": ("straight", "turned", "tapered")},
-    "table": {"top": ("rect", "round"), "base": ("legs", "pedestal")},
+    "table": {"top": ("rect", "round"), "base": ("legs", "pedestal"),
+              "support": ("straight", "turned", "tapered", "disc", "cross", "splayed")},  # legs or foot
     "sofa": {"seats": (1, 2, 3), "arms": ("box", "rolled", "thin", "none"),
              "cushions": ("none", "seat", "seat_back")},
     "plane": {"wings": ("straight", "swept"), "engines": (0, 2, 4), "tail": ("conventional", "t_tail")},
@@ -151,7 +152,7 @@ def chair(rng: np.random.Generator) -> tuple[Parts, dict]:
 def table(rng: np.random.Generator) -> tuple[Parts, dict]:
     top = _pick(rng, VARIANTS["table"]["top"])
     base = _pick(rng, VARIANTS["table"]["base"], p=[0.65, 0.35])
-    H = _u(rng, 0.45, 0.78)
+    H = _u(rng, 0.45, 0.95)  # to bar height: half the real tables are as tall as wide
     tt = _u(rng, 0.035, 0.06)
     P = Parts()
     if top == "rect":
@@ -193,13 +194,19 @@ def table(rng: np.random.Generator) -> tuple[Parts, dict]:
     else:
         cr = _u(rng, 0.04, 0.09)
         P.cylinder(cr, (H - tt) / 2 + 0.01, (0, (H - tt) / 2, 0))
-        foot = _pick(rng, ("disc", "cross"))
+        foot = _pick(rng, ("disc", "cross", "splayed"))
         span = min(reach) * _u(rng, 0.55, 0.8)
         if foot == "disc":
             P.cylinder(span, 0.022, (0, 0.022, 0), rounding=0.01)
-        else:
+        elif foot == "cross":
             for ang in (45.0, 135.0):
                 P.box((span, 0.025, 0.03), (0, 0.025, 0), R=rotation("y", ang), rounding=0.01)
+        else:  # three or four feet sloping from low on the column to the floor (tripod tables)
+            n, y0 = int(rng.integers(3, 5)), _u(rng, 0.12, 0.3) * (H - tt)
+            for k in range(n):
+                a = 2 * math.pi * k / n + math.pi / 2
+                P.round_cone((0, y0, 0), (span * math.cos(a), 0.02, span * math.sin(a)),
+                             0.7 * cr, 0.02)
         leg_style = foot
     return P, {"top": top, "base": base, "support": leg_style, "apron": apron, "shelf": shelf,
                "height": H}
