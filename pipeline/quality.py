@@ -85,6 +85,7 @@ def _median(v: list[float]) -> float | None:
 
 def table(results: list[dict], ceilings: dict[str, list[float]]) -> str:
     f = lambda v, d=3: "n/a" if v is None else f"{v:.{d}f}"  # noqa: E731
+    ratio = lambda a, b: f"{a / b:.2f}x" if a and b else "n/a"  # noqa: E731
     lines = ["| category | shapes | ceiling (dense SDF) | true cameras | ratio to ceiling | COLMAP | "
              "ratio to true cameras | seconds per video (true / COLMAP) | COLMAP frames registered |",
              "|---" * 9 + "|"]
@@ -95,10 +96,10 @@ def table(results: list[dict], ceilings: dict[str, list[float]]) -> str:
         c = _median(ceil)
         true, col = med["true cameras"], med["COLMAP"]
         reg = sum(r["frames_used"] for r in by["COLMAP"]), sum(r["frames"] for r in by["COLMAP"])
-        lines.append(f"| {cat} | {len(by['true cameras'])} | {f(c)} | {f(true)} | "
-                     f"{f(true / c if true and c else None, 2)}x | {f(col)} | "
-                     f"{f(col / true if col and true else None, 2)}x | {f(sec['true cameras'], 0)} / {f(sec['COLMAP'], 0)} | "
-                     f"{reg[0]}/{reg[1]} |")
+        lines.append(f"| {cat} | {len(by['true cameras']) or len(by['COLMAP'])} | {f(c)} | {f(true)} | "
+                     f"{ratio(true, c)} | {f(col)} | {ratio(col, true)} | "
+                     f"{f(sec['true cameras'], 0)} / {f(sec['COLMAP'], 0)} | "
+                     f"{f'{reg[0]}/{reg[1]}' if by['COLMAP'] else 'n/a'} |")
     return "\n".join(lines)
 
 

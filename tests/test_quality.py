@@ -1,0 +1,18 @@
+"""The quality table's arithmetic: medians, ratios, and a mode that did not run."""
+from pipeline.quality import table
+
+
+def _run(cat, mode, chamfer, seconds, used=40):
+    return {"category": cat, "mode": mode, "chamfer_x1000": chamfer, "seconds": seconds, "frames_used": used, "frames": 40}
+
+
+def test_table_medians_and_ratios():
+    runs = [_run("chair", "true cameras", c, s) for c, s in ((0.2, 100), (0.6, 300), (1.0, 200))]
+    runs += [_run("chair", "COLMAP", c, 400, used=u) for c, u in ((0.9, 40), (0.3, 38), (0.66, 40))]
+    row = table(runs, {"chair": [0.1, 0.3, 0.5]}).splitlines()[2]
+    assert row == "| chair | 3 | 0.300 | 0.600 | 2.00x | 0.660 | 1.10x | 200 / 400 | 118/120 |"
+
+
+def test_table_with_one_mode_says_n_a_for_the_other():
+    row = table([_run("car", "true cameras", 0.5, 90)], {"car": [0.25]}).splitlines()[2]
+    assert row == "| car | 1 | 0.250 | 0.500 | 2.00x | n/a | n/a | 90 / n/a | n/a |"
