@@ -180,15 +180,7 @@ def _plot(rows, path: Path) -> None:
     plt.close(fig)
 
 
-def renderer_main(args) -> int:
-    from rich.console import Console
-
-    console = Console(stderr=True)
-    torch.set_num_threads(args.threads or os.cpu_count() or 1)
-    if args.prior and not (Path(args.prior) / "specs.json").exists():
-        console.print(f"[red]error:[/] {args.prior}: not a prior folder (no specs.json)")
-        return 2
-    field, scene = load_scene(args.prior, console)
+def renderer_main(args, field, scene: str, console) -> int:
     sizes = [args.size] if args.size else [512, 128]
     _render(field, scene_camera(16), dc.TracerConfig.preset("dist"))  # first-call warm-up
     rows = []
@@ -236,15 +228,7 @@ def silhouette_rows(field, size: int, repeats: int, console) -> list[dict]:
     return rows
 
 
-def silhouette_main(args) -> int:
-    from rich.console import Console
-
-    console = Console(stderr=True)
-    torch.set_num_threads(args.threads or os.cpu_count() or 1)
-    if args.prior and not (Path(args.prior) / "specs.json").exists():
-        console.print(f"[red]error:[/] {args.prior}: not a prior folder (no specs.json)")
-        return 2
-    field, scene = load_scene(args.prior, console)
+def silhouette_main(args, field, scene: str, console) -> int:
     rows = silhouette_rows(field, args.size or 128, args.repeats, console)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -268,23 +252,28 @@ def silhouette_main(args) -> int:
 
 
 def main(argv=None) -> int:
+    from rich.console import Console
+
     p = argparse.ArgumentParser(prog="dist-bench", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    common = argparse.ArgumentParser(add_help=False)
+    common.add_argument("--prior", help="a prior folder in DeepSDF's layout (default: the fitted chair decoder)")
+    common.add_argument("--out", default="bench_out", help="output folder (default: bench_out)")
+    common.add_argument("--repeats", type=int, default=3, help="timed runs per row (median reported)")
+    common.add_argument("--threads", type=int, help="torch CPU threads (default: all cores; on a busy machine use 1: "
+                                                    "spinning intra-op threads slow down many times under contention)")
     sub = p.add_subparsers(dest="cmd", required=True)
-    r = sub.add_parser("renderer", help="DIST's feedforward table: queries, seconds and accuracy per schedule")
-    r.add_argument("--prior", help="a prior folder in DeepSDF's layout (default: the fitted chair decoder)")
+    r = sub.add_parser("renderer", parents=[common], help="DIST's feedforward table: queries, seconds and accuracy per schedule")
     r.add_argument("--size", type=int, help="one image size (default: 512 and 128)")
-    r.add_argument("--out", default="bench_out", help="output folder (default: bench_out)")
-    r.add_argument("--repeats", type=int, default=3, help="timed renders per row (median reported)")
-    r.add_argument("--threads", type=int, help="torch CPU threads (default: all cores; on a busy machine use 1: "
-                                               "spinning intra-op threads slow down many times under contention)")
-    sl = sub.add_parser("silhouette", help="the silhouette loss's deepest-f samples: queries and seconds")
-    sl.add_argument("--prior", help="a prior folder in DeepSDF's layout (default: the fitted chair decoder)")
+    sl = sub.add_parser("silhouette", parents=[common], help="the silhouette loss's deepest-f samples: queries and seconds")
     sl.add_argument("--size", type=int, help="image size (default: 128)")
-    sl.add_argument("--out", default="bench_out", help="output folder (default: bench_out)")
-    sl.add_argument("--repeats", type=int, default=3, help="timed steps per row (median reported)")
-    sl.add_argument("--threads", type=int, help="torch CPU threads (default: all cores)")
     args = p.parse_args(argv)
-    return renderer_main(args) if args.cmd == "renderer" else silhouette_main(args)
+    console = Console(stderr=True)
+    torch.set_num_threads(args.threads or os.cpu_count() or 1)
+    if args.prior and not (Path(args.prior) / "specs.json").exists():
+        console.print(f"[red]error:[/] {args.prior}: not a prior folder (no specs.json)")
+        return 2
+    field, scene = load_scene(args.prior, console)
+    return (renderer_main if args.cmd == "renderer" else silhouette_main)(args, field, scene, console)
 
 
 if __name__ == "__main__":

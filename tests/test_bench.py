@@ -5,12 +5,18 @@ from pipeline import bench
 from test_renderer import _fitted_small_decoder
 
 
-def test_renderer_bench_writes_the_table(tmp_path):
+def _bench(tmp_path, cmd: str):
+    """``dist-bench cmd`` on a tiny fitted prior at 24 px; its output folder."""
     dec, code = _fitted_small_decoder()
     dec.save(tmp_path / "prior", codes=code[None])
     out = tmp_path / "out"
-    assert bench.main(["renderer", "--prior", str(tmp_path / "prior"), "--size", "24", "--repeats", "1",
+    assert bench.main([cmd, "--prior", str(tmp_path / "prior"), "--size", "24", "--repeats", "1",
                        "--out", str(out), "--threads", "1"]) == 0
+    return out
+
+
+def test_renderer_bench_writes_the_table(tmp_path):
+    out = _bench(tmp_path, "renderer")
     rows = list(csv.DictReader(open(out / "renderer.csv")))
     assert list(rows[0].keys()) == bench.COLUMNS
     assert [r["row"] for r in rows] == ["naive", "parallel", "dynamic", "aggressive", "c2f50", "c2f100", "fast"]
@@ -27,11 +33,7 @@ def test_bench_rejects_a_folder_that_is_not_a_prior(tmp_path):
 
 
 def test_silhouette_bench_counts_the_deepest_f_samples_exactly(tmp_path):
-    dec, code = _fitted_small_decoder()
-    dec.save(tmp_path / "prior", codes=code[None])
-    out = tmp_path / "out"
-    assert bench.main(["silhouette", "--prior", str(tmp_path / "prior"), "--size", "24", "--repeats", "1",
-                       "--out", str(out), "--threads", "1"]) == 0
+    out = _bench(tmp_path, "silhouette")
     rows = list(csv.DictReader(open(out / "silhouette.csv")))
     assert [int(r["interior_samples"]) for r in rows] == list(bench.SIL_SAMPLES)
     n_bg = int(rows[0]["background_hits"])
