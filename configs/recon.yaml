@@ -21,7 +21,7 @@ poses:
   exhaustive_max: 40  # exhaustive matching up to this many frames, sequential above
   overlap: 10         # sequential matching window
   focal_prior: 1.2    # focal = this * longer side when no intrinsics are given
-  threads: 1          # COLMAP mapping threads; 1 (with the seed) makes the poses repeatable
+  threads: 1          # COLMAP threads (extraction, matching, mapping); 1 with the seed: repeatable poses
 observe:
   depth_keep: dense   # dense | "<p>%" | <points per frame>
 align:

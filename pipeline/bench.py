@@ -53,8 +53,8 @@ def scene_camera(size: int, views: tuple[int, ...] = (0,)) -> dc.Camera:
     """Three-quarter views (60 degrees apart) of the unit sphere filling the frame; the
     feedforward table renders one, as the paper does."""
     el, dist = math.radians(20), 2.2
-    eyes = [[dist * math.cos(el) * math.sin(math.radians(35 + 60 * v)), dist * math.sin(el),
-             dist * math.cos(el) * math.cos(math.radians(35 + 60 * v))] for v in views]
+    azs = [math.radians(35 + 60 * v) for v in views]
+    eyes = [[dist * math.cos(el) * math.sin(az), dist * math.sin(el), dist * math.cos(el) * math.cos(az)] for az in azs]
     half = math.asin(1.0 / dist)  # the bounding sphere just fits
     f = 0.5 * size / math.tan(half)
     return dc.Camera.look_at(eyes, [0, 0, 0], [0, 1, 0], (f, f, size / 2, size / 2), (size, size))
@@ -213,9 +213,9 @@ def silhouette_rows(field, size: int, repeats: int, console) -> list[dict]:
             t0 = time.perf_counter()
             out = dc.render(field, cams, cfg, normals=False, background=~mask)
             loss = losses.silhouette_loss(out, mask)
-            grads = torch.autograd.grad(loss, params, allow_unused=True) if params else ()
+            if params:  # the backward pass a fitting step pays for
+                torch.autograd.grad(loss, params, allow_unused=True)
             times.append(time.perf_counter() - t0)
-        del grads
         false_hits = int((out.hit & ~mask).sum())
         rows.append({"interior_samples": k, "size": size, "views": cams.B, "queries": out.stats.queries,
                      "seconds_median": round(statistics.median(times), 4), "background_hits": false_hits,

@@ -20,9 +20,10 @@ camera updates, Adam moments, the view sampler's state), so a killed run resumes
 where an uninterrupted one would. With ``keep_best``, the last state gives way to the
 validated one (every ``val_every`` steps, and the start) with the highest silhouette IoU
 over ``val_views`` fixed whole views when that beats the last one's by more than
-``keep_best_margin``: a guard against a fit that runs away (the demo's armchair, before the deepest-f silhouette: IoU 0.56 to 0.30),
-not a selector, since IoUs at ``image_side`` differ by ~0.01 between equally good states (chair
-10000: kept step 50 at 0.803 over the last at 0.792 turned Chamfer x1000 1.01 into 1.51).
+``keep_best_margin``: a guard against a fit that runs away (the demo's armchair, before the
+deepest-f silhouette: IoU 0.56 to 0.30), not a selector, since IoUs at ``image_side`` differ
+by ~0.01 between equally good states (chair 10000: kept step 50 at 0.803 over the last at
+0.792 turned Chamfer x1000 1.01 into 1.51).
 Writes ``optim/ckpt.pt``, ``optim/log.csv``, ``optim/result.json``, ``optim/previews/``.
 """
 from __future__ import annotations

@@ -111,9 +111,9 @@ def run_colmap(cfg, workdir: Path, names: list[str], size: tuple[int, int], K_kn
     K = K_known if K_known is not None else np.array([cfg.poses.focal_prior * max(W, H)] * 2 + [W / 2, H / 2])
     reader = pycolmap.ImageReaderOptions(camera_model="PINHOLE", camera_params=",".join(f"{v:.6f}" for v in K))
     db = col / "database.db"
-    # A fixed seed and one mapping thread: the same frames give the same poses on every run
-    # (with threads, the demo's camera centres moved by ~0.2 units between two runs and its
-    # Chamfer x1000 went from 0.90 to 1.54).
+    # A fixed seed and one thread for extraction, matching and mapping: the same frames give
+    # the same poses on every run (with threads, the demo's camera centres moved by ~0.2 units
+    # between two runs and its Chamfer x1000 went from 0.90 to 1.54).
     pycolmap.set_random_seed(int(cfg.seed))
     threads = int(cfg.poses.threads)
     opts = pycolmap.IncrementalPipelineOptions(ba_refine_focal_length=K_known is None, ba_refine_principal_point=False,
