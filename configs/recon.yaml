@@ -41,6 +41,7 @@ optim:
   lr_sim: 0.003       # chair 10000, true cameras: 0.001 left 0.016 of translation error (z), 0.003 0.005
   lr_final: 0.1       # cosine decay of both rates to this fraction at the last step
   w_sil: 1.0
+  w_miss: 1.0         # weight of missed mask pixels against false hits in the silhouette loss (README)
   w_depth: 1.0
   w_photo: 0.0        # photometric warp to the nearest view (colour L1); 0: off
   w_code: 0.01
@@ -49,6 +50,7 @@ optim:
   w_cam: 1.0
   renderer: fast
   gradient: implicit
+  start_candidates: 0 # >0: start from the best of the mean code and this many training codes (README)
   restarts: 0
   restart_iters: 10
   restart_sigma: 0.05

@@ -36,19 +36,22 @@ def depth_loss(out: RenderOutput, depth: torch.Tensor, kind: str = "l1") -> torc
     return _mean(r, m, out.depth)
 
 
-def silhouette_loss(out: RenderOutput, mask: torch.Tensor, margin: float = 1e-2) -> torch.Tensor:
+def silhouette_loss(out: RenderOutput, mask: torch.Tensor, margin: float = 1e-2,
+                    miss_weight: float = 1.0) -> torch.Tensor:
     """DIST's silhouette loss on the smallest f along each ray.
 
     Object pixels the render misses pull that value down to 0 (``relu(f_min)``); background
     pixels it hits push their value up (``relu(margin - f_min)``): the surface value, f ~ 0,
     or, when rendered with ``background=~mask``, the deepest f along the ray, so that the
     loss measures how far the ray is from missing. The margin, above any convergence
-    threshold, keeps the gradient alive.
+    threshold, keeps the gradient alive. ``miss_weight`` scales the missed object pixels'
+    term: every wrong pixel pulls with a unit gradient on its f, and left equal the two kinds
+    settle on thin parts too thin and narrow gaps filled (see the optimize stage).
     mask: [B, H, W] (or [B, N]) bool. Averaged over all pixels.
     """
     mask = mask.bool()
     f = out.min_sdf
-    loss = torch.where(mask & ~out.hit, torch.relu(f), torch.zeros_like(f))
+    loss = miss_weight * torch.where(mask & ~out.hit, torch.relu(f), torch.zeros_like(f))
     loss = loss + torch.where(~mask & out.hit, torch.relu(margin - f), torch.zeros_like(f))
     return loss.mean()
 

@@ -30,7 +30,7 @@ from dataclasses import dataclass
 import torch
 
 from .camera import Camera
-from .tracer import TracerConfig, _Counter, ray_sphere, trace
+from .tracer import TracerConfig, _Counter, ray_sphere, resolve_march_dtype, trace
 
 
 @dataclass
@@ -223,7 +223,11 @@ def _deepest_sdf(field, o, d, t_hit, cfg: TracerConfig):
     # (thin parts: a wing, a chair's back), the last ones far apart across the sphere.
     s = (torch.arange(1, k + 1, dtype=o.dtype, device=o.device) / k) ** 2
     ts = t_hit[:, None] + (t_far - t_hit).clamp_min(0)[:, None] * s
-    F = _Counter(field, cfg.chunk)  # the march's chunked evaluation: M * k points can be many
+    # The march's field (bf16 where the preset marches in bf16) and chunked evaluation: the
+    # samples only choose the argmin, and the value there is evaluated again below at full
+    # precision, with its gradient.
+    mdtype = resolve_march_dtype(cfg, o.device)
+    F = _Counter(field.for_marching(mdtype) if hasattr(field, "for_marching") else field, cfg.chunk)
     with torch.no_grad():
         xs = o.detach()[:, None] + ts[..., None] * d.detach()[:, None]
         fs = F(xs.reshape(-1, 3)).reshape(ts.shape)

@@ -12,8 +12,10 @@ around the mask's outline (where the silhouette loss lives; thin parts such as c
 vanish in a downsampled image), or, with ``rays_per_view: 0``, whole images resized to
 ``image_side``. With ``refine_cameras`` each camera also gets a pose update (rotation,
 translation in its own frame; ``lr_cam``, kept small by ``w_cam``), and the refined cameras
-go to ``optim/cameras.json``. Restarts: the mean code and ``restarts`` random codes each run
-``restart_iters`` steps; the lowest loss continues.
+go to ``optim/cameras.json``. The start code is the aligned mean code or, with
+``start_candidates``, the best by silhouette IoU of it and that many of the prior's training
+codes. Restarts: the start code and ``restarts`` random codes each run ``restart_iters``
+steps; the lowest loss continues.
 
 A checkpoint every ``ckpt_every`` steps holds everything the loop needs (code, similarity,
 camera updates, Adam moments, the view sampler's state), so a killed run resumes and ends
@@ -59,7 +61,7 @@ def pixel_uv(pix: torch.Tensor, width: int) -> torch.Tensor:
 
 
 RESUME_FILES = ("optim/ckpt.pt",)  # what force=[optimize] deletes so that it starts over
-CKPT_LAYOUT = 4  # bumped when the checkpoint's content changes (4: states as _state dicts)
+CKPT_LAYOUT = 5  # bumped when the checkpoint's content changes (5: the start code's choice)
 
 
 class Problem:
@@ -146,7 +148,8 @@ class Problem:
             # weight does not depend on the size of COLMAP's world. A miss costs its distance,
             # a false hit the margin plus its depth (render's ``background``).
             s = sim.scale.detach()
-            terms["silhouette"] = self.cfg.optim.w_sil * losses.silhouette_loss(out, mask, margin=1e-2 * s) / s
+            terms["silhouette"] = self.cfg.optim.w_sil * losses.silhouette_loss(
+                out, mask, margin=1e-2 * s, miss_weight=self.cfg.optim.w_miss) / s
         if depth is not None:
             terms["depth"] = self.cfg.optim.w_depth * losses.depth_loss(out, depth)
         if self.use_photo:
@@ -231,13 +234,17 @@ def view_overlaps(prob: "Problem", code, sim, delta, views, chunk: int = 8) -> t
     return torch.cat(inter).double().numpy(), torch.cat(union).double().numpy()
 
 
+def _val_views(prob: "Problem") -> np.ndarray:
+    """``val_views`` views spread evenly over the sequence (the same ones every time)."""
+    return np.linspace(0, prob.cams.B - 1, min(prob.cams.B, prob.cfg.optim.val_views)).round().astype(int)
+
+
 def _snapshot(prob: "Problem", code, sim, delta, it: int) -> dict | None:
     """The state at step ``it`` with its silhouette IoU over ``val_views`` whole views (the
     same views each time, at ``image_side``; pixels pooled over the views); None without masks."""
     if prob.masks is None:
         return None
-    views = np.linspace(0, prob.cams.B - 1, min(prob.cams.B, prob.cfg.optim.val_views)).round().astype(int)
-    inter, union = view_overlaps(prob, code, sim, delta, views)
+    inter, union = view_overlaps(prob, code, sim, delta, _val_views(prob))
     return {"it": it, "val_iou": float(inter.sum() / max(union.sum(), 1)), **_state(code, sim, delta)}
 
 
@@ -271,10 +278,44 @@ def _preview(prob: Problem, code, sim, frames_dir: Path, out: Path, view: int = 
     cv2.imwrite(str(out), np.concatenate([over, nrm], 1))
 
 
-def _restarts(cfg, prob: Problem, init: dict, rng: np.random.Generator):
-    """Mean code plus random codes, a few steps each; the lowest final loss wins."""
+def start_candidates(codes: torch.Tensor, k: int, seed: int) -> list[int]:
+    """Rows of the prior's training codes [N, L] that stand for k clusters of them (k-means,
+    seeded): each cluster's code nearest its centre, in the order of the clusters."""
+    from scipy.cluster.vq import kmeans2
+
+    X = codes.double().numpy()
+    if k >= len(X):
+        return list(range(len(X)))
+    centres, _ = kmeans2(X, k, seed=seed, minit="++")
+    return list(dict.fromkeys(int(((X - c) ** 2).sum(1).argmin()) for c in centres))
+
+
+def _start_code(cfg, prob: Problem, init: dict) -> tuple[torch.Tensor, dict | None]:
+    """The code the fit starts from: the aligned mean code or, with ``start_candidates`` > 0
+    and training codes in the prior, whichever of the mean code and that many training codes
+    (``start_candidates``) has the best silhouette IoU over the validation views at the
+    aligned similarity. The mean code blurs slats and gaps that a training code may have;
+    starting there the fit keeps them (chair 10003: Chamfer x1000 1.07 -> 0.77, README)."""
+    mean = torch.tensor(init["code"], dtype=torch.float32)
+    k, codes = cfg.optim.start_candidates, prob.prior.codes
+    if not k or codes is None or prob.masks is None:
+        return mean, None
+    rows = start_candidates(codes, k, cfg.seed)
+    cands = [mean] + [codes[i].float() for i in rows]
+    views = _val_views(prob)
+    _, sim = _params(init, mean)
+    ious = []
+    for c in cands:
+        inter, union = view_overlaps(prob, c, sim, None, views)
+        ious.append(float(inter.sum() / max(union.sum(), 1)))
+    best = int(np.argmax(ious))
+    return cands[best].clone(), {"training_rows": [None] + rows, "val_iou": ious, "chosen": best}
+
+
+def _restarts(cfg, prob: Problem, init: dict, rng: np.random.Generator, code0: torch.Tensor):
+    """The start code plus random codes, a few steps each; the lowest final loss wins."""
     L = prob.prior.spec.code_size
-    starts = [torch.tensor(init["code"], dtype=torch.float32)]
+    starts = [code0]
     starts += [torch.tensor(rng.normal(0, cfg.optim.restart_sigma, L), dtype=torch.float32) for _ in range(cfg.optim.restarts)]
     if len(starts) == 1:
         return starts[0], []
@@ -307,11 +348,12 @@ def run(cfg, workdir: Path, progress=None) -> dict:
     t0 = time.perf_counter()
     if ckpt is None:
         rng = np.random.default_rng(cfg.seed)
-        code0, restart_scores = _restarts(cfg, prob, init, rng)
+        start_code, start = _start_code(cfg, prob, init)
+        code0, restart_scores = _restarts(cfg, prob, init, rng, start_code)
         code, sim = _params(init, code0)
         delta = _camera_delta(cfg, prob.cams.B)
         opt = _optimizer(cfg, code, sim, delta)
-        start, rows, elapsed, best = 0, [], 0.0, _snapshot(prob, code, sim, delta, 0)
+        start_it, rows, elapsed, best = 0, [], 0.0, _snapshot(prob, code, sim, delta, 0)
     else:
         code, sim = _params(init, ckpt["state"]["code"])
         delta = _camera_delta(cfg, prob.cams.B)
@@ -320,10 +362,11 @@ def run(cfg, workdir: Path, progress=None) -> dict:
         opt.load_state_dict(ckpt["opt"])
         rng = np.random.default_rng()
         rng.bit_generator.state = ckpt["rng"]
-        start, rows, elapsed, restart_scores = ckpt["it"], ckpt["rows"], ckpt["elapsed"], ckpt["restart_scores"]
+        start_it, rows, elapsed, restart_scores = ckpt["it"], ckpt["rows"], ckpt["elapsed"], ckpt["restart_scores"]
+        start = ckpt["start"]
         best = ckpt["best"]
     frames_dir = workdir / "frames"
-    for it in range(start, cfg.optim.iters):
+    for it in range(start_it, cfg.optim.iters):
         _set_lr(cfg, opt, it)
         loss, terms, iou, _ = prob.loss(code, sim, *prob.sample(rng), delta=delta)
         opt.zero_grad()
@@ -345,7 +388,8 @@ def run(cfg, workdir: Path, progress=None) -> dict:
         if (it + 1) % cfg.optim.ckpt_every == 0 or last:
             _save(ckpt_path, {"key": key, "layout": CKPT_LAYOUT, "it": it + 1, "state": _state(code, sim, delta),
                               "best": best, "opt": opt.state_dict(), "rng": rng.bit_generator.state, "rows": rows,
-                              "restart_scores": restart_scores, "elapsed": elapsed + time.perf_counter() - t0})
+                              "restart_scores": restart_scores, "start": start,
+                              "elapsed": elapsed + time.perf_counter() - t0})
     with open(out / "log.csv", "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(dict.fromkeys(k for r in rows for k in r)))  # val_iou: checkpoint rows only
         w.writeheader()
@@ -366,7 +410,7 @@ def run(cfg, workdir: Path, progress=None) -> dict:
               "sim3": {"scale": float(sim.scale), "R": sim.R.detach().tolist(), "t": sim.trans.detach().tolist()},
               "iters": cfg.optim.iters, "final_loss": rows[-1]["loss"] if rows else None,
               "mean_iou_all_views": None if final_iou is None else float(final_iou),
-              "used_depth": prob.use_depth, "restart_losses": restart_scores,
+              "used_depth": prob.use_depth, "restart_losses": restart_scores, "start": start,
               "kept_iter": kept, "last_val_iou": last_iou,
               "kept_val_iou": last_iou if kept == cfg.optim.iters else best["val_iou"]}
     if delta is not None:

@@ -198,6 +198,23 @@ def test_silhouette_loss_on_missed_object_pixels_is_the_ray_distance_to_the_surf
     assert lo - 1e-5 <= loss <= lo + 1e-2 * miss.sum().item() / (H * W)
 
 
+def test_silhouette_miss_weight_scales_the_missed_pixels_only():
+    sphere = A.Sphere(0.5)
+    out = dc.render(sphere, front_camera(SIZE), cfg())
+    miss, false_hit = out.hit.clone(), out.hit.clone()
+    ring = ~out.hit & interior(~out.hit)  # background pixels the target claims: misses
+    miss[ring] = True
+    false_hit[interior(out.hit)] = False  # object pixels the target drops: false hits
+    assert ring.sum() > 20 and (out.hit & ~false_hit).sum() > 20
+    for mask in (miss, false_hit):
+        base = losses.silhouette_loss(out, mask)
+        (g1,) = torch.autograd.grad(base, sphere.radius, retain_graph=True)
+        heavy = losses.silhouette_loss(out, mask, miss_weight=3.0)
+        (g3,) = torch.autograd.grad(heavy, sphere.radius, retain_graph=True)
+        k = 3.0 if mask is miss else 1.0  # false hits keep their weight
+        assert base > 0 and torch.allclose(heavy, k * base) and torch.allclose(g3, k * g1)
+
+
 @pytest.mark.parametrize("target_radius,sign", [(0.6, -1), (0.4, 1)])
 def test_silhouette_loss_gradient_moves_toward_the_target(target_radius, sign):
     cam = front_camera(SIZE, B=2)

@@ -210,6 +210,28 @@ def test_background_hits_report_the_deepest_sdf_along_the_ray():
     torch.testing.assert_close(out.min_sdf[~h].detach(), plain.min_sdf[~h])
 
 
+@pytest.mark.skipif(not dc.decoder.bf16_supported(), reason="no fast bf16 on this CPU")
+def test_deepest_sdf_sampled_in_bf16_matches_float32_and_keeps_its_gradient():
+    """The interior samples run in the march's dtype (bf16 with ``fast``) only to pick the
+    argmin; the value there is evaluated again in float32, so it matches a float32 sampling
+    to within the bf16 error of the choice, and its gradient flows."""
+    dec, code = _fitted_small_decoder()
+    cams = front_camera((24, 32))
+    bg = torch.ones(1, 24, 32, dtype=torch.bool)
+    code = code.clone().requires_grad_(True)
+    outs = {}
+    for dtype in ("bfloat16", "float32"):
+        cfg = dc.TracerConfig.preset("fast", march_dtype=dtype)
+        outs[dtype] = dc.render(dec.bind(code), cams, cfg, background=bg)
+    a, b = outs["bfloat16"], outs["float32"]
+    both = a.hit & b.hit
+    assert both.sum() > 100
+    assert (b.min_sdf[both] < -0.05).float().mean() > 0.5  # deep values, not surface ones
+    assert (a.min_sdf[both] - b.min_sdf[both]).abs().max() < 5e-3
+    (g,) = torch.autograd.grad(a.min_sdf[both].sum(), code)
+    assert torch.isfinite(g).all() and g.abs().sum() > 0
+
+
 def test_silhouette_gradient_lifts_a_plate_seen_from_above_toward_its_mask():
     """A plate (a wing) seen from 30 degrees above, wider than its mask and 0.08 below it:
     descent must raise it. With f at the surface point the false hits on its top push it
