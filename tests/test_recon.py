@@ -157,6 +157,38 @@ def test_colmap_registering_too_few_frames_is_a_clear_error(tmp_path):
     _expect_error([flat, f"workdir={tmp_path / 'w'}", "ingest.blur_reject=false"], "COLMAP")
 
 
+def test_start_candidates_take_one_code_per_cluster():
+    from pipeline.optimize import start_candidates
+    gen = torch.Generator().manual_seed(0)
+    centres = torch.eye(8)[:4] * 5  # four clusters far apart
+    codes = (centres.repeat_interleave(10, 0) + 0.1 * torch.randn(40, 8, generator=gen))[torch.randperm(40, generator=gen)]
+    rows = start_candidates(codes, 4, seed=0)
+    assert rows == start_candidates(codes, 4, seed=0)  # seeded
+    cluster = (codes @ centres.T).argmax(1)
+    assert sorted(int(cluster[r]) for r in rows) == [0, 1, 2, 3]
+    for r in rows:  # each is its cluster's member nearest the cluster's mean
+        members = (cluster == cluster[r]).nonzero()[:, 0]
+        mean = codes[members].mean(0)
+        assert r == int(members[(codes[members] - mean).norm(dim=1).argmin()])
+    assert start_candidates(codes[:3], 5, seed=0) == [0, 1, 2]
+
+
+def test_start_code_is_the_best_candidate_by_iou(scene, tmp_path):
+    src, prior = scene
+    dec, code = _fitted_small_decoder()
+    gen = torch.Generator().manual_seed(1)
+    codes = torch.cat([code[None], torch.randn(5, code.numel(), generator=gen)])  # the sphere's code and 5 others
+    dec.save(tmp_path / "prior", codes=codes)
+    work = tmp_path / "work"
+    r = _cli(src, f"prior_dir={tmp_path / 'prior'}", f"workdir={work}", *FAST, "optim.iters=2", "optim.start_candidates=3")
+    assert r.returncode == 0, r.stderr[-2000:]
+    start = json.loads((work / "optim" / "result.json").read_text())["start"]
+    rows, ious = start["training_rows"], start["val_iou"]
+    assert rows[0] is None and len(set(rows[1:])) == 3 and all(0 <= i < 6 for i in rows[1:])
+    assert len(ious) == 4 and start["chosen"] == int(np.argmax(ious))
+    assert all(0 <= v <= 1 for v in ious) and len(set(np.round(ious, 6))) > 1  # the candidates differ
+
+
 def test_killed_optimize_resumes_to_the_same_result(scene, tmp_path):
     """With every optimised quantity on (code, similarity, camera updates, photometric term)."""
     src, prior = scene
