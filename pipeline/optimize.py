@@ -294,8 +294,8 @@ def _start_code(cfg, prob: Problem, init: dict) -> tuple[torch.Tensor, dict | No
     """The code the fit starts from: the aligned mean code or, with ``start_candidates`` > 0
     and training codes in the prior, whichever of the mean code and that many training codes
     (``start_candidates``) has the best silhouette IoU over the validation views at the
-    aligned similarity. The mean code blurs slats and gaps that a training code may have;
-    starting there the fit keeps them (chair 10003: Chamfer x1000 1.07 -> 0.77, README)."""
+    aligned similarity. Where a fit ends depends on where it starts (README: of three chairs
+    two end better from the chosen training code, one worse)."""
     mean = torch.tensor(init["code"], dtype=torch.float32)
     k, codes = cfg.optim.start_candidates, prob.prior.codes
     if not k or codes is None or prob.masks is None:
