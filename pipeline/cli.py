@@ -14,7 +14,8 @@ one, only=<stage> runs one alone), all under the work dir (default outputs/<VIDE
 Common overrides: prior=chair (or a folder)  optim.iters=200  optim.renderer=fast|dist
   optim.image_side=96  ingest.max_frames=40  observe.depth_keep=10%  seed=0
   poses.threads=1 (COLMAP: seeded and repeatable; -1 uses every core, runs then differ)
-  optim.start_candidates=24 (start from the best training code)  optim.w_miss=2 (README)
+  optim.start_candidates=24 (start from the best training code)  optim.w_miss=2
+  optim.code_warmup=30 (the code's rate ramps up while the similarity settles; README)
 Sweeps: -m optim.iters=100,200 (Hydra multirun; hydra/launcher=joblib runs jobs in parallel).
 Bad input gets one line naming the file and exit code 2; finished stages stay on disk.
 """

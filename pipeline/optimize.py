@@ -197,11 +197,14 @@ def _camera_delta(cfg, n_views: int):
 
 def _set_lr(cfg, opt, it: int) -> None:
     """Cosine decay from the configured rates to ``lr_final`` times them at the last step: the
-    late steps average out the noise of the few views and rays each step sees."""
+    late steps average out the noise of the few views and rays each step sees. With
+    ``code_warmup`` the code's rate (the first group) also ramps up linearly from 0 over that
+    many steps, so that the similarity settles before the shape bends to a misaligned view."""
     o = cfg.optim
     k = o.lr_final + (1 - o.lr_final) * 0.5 * (1 + np.cos(np.pi * it / max(1, o.iters - 1)))
-    for g in opt.param_groups:
-        g["lr"] = g["base_lr"] * k
+    for i, g in enumerate(opt.param_groups):
+        warm = min(1.0, it / o.code_warmup) if i == 0 and o.code_warmup > 0 else 1.0
+        g["lr"] = g["base_lr"] * k * warm
 
 
 def _state(code, sim, delta) -> dict:

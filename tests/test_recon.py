@@ -173,6 +173,20 @@ def test_start_candidates_take_one_code_per_cluster():
     assert start_candidates(codes[:3], 5, seed=0) == [0, 1, 2]
 
 
+def test_code_warmup_ramps_only_the_code_rate():
+    from omegaconf import OmegaConf
+    from pipeline.optimize import _set_lr
+    code, other = torch.zeros(3, requires_grad=True), torch.zeros(3, requires_grad=True)
+    opt = torch.optim.Adam([{"params": [code], "base_lr": 0.01}, {"params": [other], "base_lr": 0.003}])
+    for warm in (0, 10):
+        cfg = OmegaConf.create({"optim": {"iters": 100, "lr_final": 0.1, "code_warmup": warm}})
+        for it, frac in ((0, 0.0), (5, 0.5), (10, 1.0), (50, 1.0)):
+            _set_lr(cfg, opt, it)
+            k = 0.1 + 0.9 * 0.5 * (1 + np.cos(np.pi * it / 99))  # the cosine decay alone
+            assert opt.param_groups[0]["lr"] == pytest.approx(0.01 * k * (frac if warm else 1.0))
+            assert opt.param_groups[1]["lr"] == pytest.approx(0.003 * k)
+
+
 def test_start_code_is_the_best_candidate_by_iou(scene, tmp_path):
     src, prior = scene
     dec, code = _fitted_small_decoder()
