@@ -13,7 +13,7 @@ from dataclasses import dataclass, replace
 
 import torch
 
-from .field import Field
+from .field import Field, marching
 
 
 def _skew(w: torch.Tensor) -> torch.Tensor:  # [..., 3] -> [..., 3, 3]
@@ -263,7 +263,7 @@ class SimilarityField(Field):
         return self.sim.scale.to(x) * self.field(self.sim.inverse_apply(x.to(self.sim.trans.dtype)).to(x.dtype))
 
     def for_marching(self, dtype):
-        inner = self.field.for_marching(dtype) if hasattr(self.field, "for_marching") else self.field
+        inner = marching(self.field, dtype)
         frozen = Sim3(*(p.detach() for p in self.sim.parameters()))
         return SimilarityField(inner, frozen)
 

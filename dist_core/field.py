@@ -31,3 +31,9 @@ class Field(torch.nn.Module):
 
     def for_marching(self, dtype: torch.dtype) -> "Field":
         return self
+
+
+def marching(field, dtype: torch.dtype):
+    """``field.for_marching(dtype)`` where the field has the hook (a plain torch module that
+    is not a :class:`Field` may not), else the field itself."""
+    return field.for_marching(dtype) if hasattr(field, "for_marching") else field

@@ -30,6 +30,7 @@ from dataclasses import dataclass
 import torch
 
 from .camera import Camera
+from .field import marching
 from .tracer import TracerConfig, _Counter, ray_sphere, resolve_march_dtype, trace
 
 
@@ -226,8 +227,7 @@ def _deepest_sdf(field, o, d, t_hit, cfg: TracerConfig):
     # The march's field (bf16 where the preset marches in bf16) and chunked evaluation: the
     # samples only choose the argmin, and the value there is evaluated again below at full
     # precision, with its gradient.
-    mdtype = resolve_march_dtype(cfg, o.device)
-    F = _Counter(field.for_marching(mdtype) if hasattr(field, "for_marching") else field, cfg.chunk)
+    F = _Counter(marching(field, resolve_march_dtype(cfg, o.device)), cfg.chunk)
     with torch.no_grad():
         xs = o.detach()[:, None] + ts[..., None] * d.detach()[:, None]
         fs = F(xs.reshape(-1, 3)).reshape(ts.shape)

@@ -27,6 +27,7 @@ import torch
 
 from .analytic import ray_sphere
 from .decoder import bf16_supported
+from .field import marching
 
 ACTIVE, HIT, MISS = 0, 1, 2
 
@@ -333,8 +334,7 @@ def trace(field, cams, cfg: TracerConfig, uv: torch.Tensor | None = None) -> Tra
     cams.validate()
     mdtype = resolve_march_dtype(cfg, cams.R.device)
     with torch.no_grad():
-        mfield = field.for_marching(mdtype) if hasattr(field, "for_marching") else field
-        F = _Counter(mfield, cfg.chunk)
+        F = _Counter(marching(field, mdtype), cfg.chunk)
         K = cfg.dist_buffer if cfg.gradient == "dist" else 0
         if uv is None and len(cfg.c2f_scales) > 1 and not cfg.naive:
             S, steps = _trace_c2f(F, cams, cfg, K, mdtype)
@@ -375,7 +375,7 @@ def _polish(S: _Rays, field, F: _Counter, cfg: TracerConfig) -> int:
     sub = S.take(idx)
     sub.status[:] = ACTIVE
     sub.lat = None
-    F32 = _Counter(field.for_marching(torch.float32) if hasattr(field, "for_marching") else field, cfg.chunk)
+    F32 = _Counter(marching(field, torch.float32), cfg.chunk)
     steps = _march(sub, F32, cfg, cfg.finish_steps, cfg.threshold, True)
     F.n += F32.n
     for k in _Rays.FIELDS:

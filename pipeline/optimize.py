@@ -242,13 +242,18 @@ def _val_views(prob: "Problem") -> np.ndarray:
     return np.linspace(0, prob.cams.B - 1, min(prob.cams.B, prob.cfg.optim.val_views)).round().astype(int)
 
 
+def _val_iou(prob: "Problem", code, sim, delta) -> float:
+    """Silhouette IoU over the ``val_views`` whole views at ``image_side``, pixels pooled."""
+    inter, union = view_overlaps(prob, code, sim, delta, _val_views(prob))
+    return float(inter.sum() / max(union.sum(), 1))
+
+
 def _snapshot(prob: "Problem", code, sim, delta, it: int) -> dict | None:
-    """The state at step ``it`` with its silhouette IoU over ``val_views`` whole views (the
-    same views each time, at ``image_side``; pixels pooled over the views); None without masks."""
+    """The state at step ``it`` with its validation IoU (the same views each time); None
+    without masks."""
     if prob.masks is None:
         return None
-    inter, union = view_overlaps(prob, code, sim, delta, _val_views(prob))
-    return {"it": it, "val_iou": float(inter.sum() / max(union.sum(), 1)), **_state(code, sim, delta)}
+    return {"it": it, "val_iou": _val_iou(prob, code, sim, delta), **_state(code, sim, delta)}
 
 
 def _write_cameras(src: Path, dst: Path, cams: dc.Camera) -> None:
@@ -296,8 +301,7 @@ def start_candidates(codes: torch.Tensor, k: int, seed: int) -> list[int]:
 def _start_code(cfg, prob: Problem, init: dict) -> tuple[torch.Tensor, dict | None]:
     """The code the fit starts from: the aligned mean code or, with ``start_candidates`` > 0
     and training codes in the prior, whichever of the mean code and that many training codes
-    (``start_candidates``) has the best silhouette IoU over the validation views at the
-    aligned similarity. Where a fit ends depends on where it starts (README: of three chairs
+    has the best silhouette IoU over the validation views at the aligned similarity. Where a fit ends depends on where it starts (README: of three chairs
     two end better from the chosen training code, one worse)."""
     mean = torch.tensor(init["code"], dtype=torch.float32)
     k, codes = cfg.optim.start_candidates, prob.prior.codes
@@ -305,12 +309,8 @@ def _start_code(cfg, prob: Problem, init: dict) -> tuple[torch.Tensor, dict | No
         return mean, None
     rows = start_candidates(codes, k, cfg.seed)
     cands = [mean] + [codes[i].float() for i in rows]
-    views = _val_views(prob)
     _, sim = _params(init, mean)
-    ious = []
-    for c in cands:
-        inter, union = view_overlaps(prob, c, sim, None, views)
-        ious.append(float(inter.sum() / max(union.sum(), 1)))
+    ious = [_val_iou(prob, c, sim, None) for c in cands]
     best = int(np.argmax(ious))
     return cands[best].clone(), {"training_rows": [None] + rows, "val_iou": ious, "chosen": best}
 
