@@ -39,7 +39,7 @@ demo: setup
 
 # The pipeline's quality table (README): pmo_ground scenes of held-out shapes, true cameras and COLMAP.
 quality: setup
-	$(PY) -m pipeline.quality --categories chair plane car --n 5 --out docs/quality
+	$(PY) -m pipeline.quality --categories chair plane car --n 10 5 5 --out docs/quality
 
 # What accuracy costs in time (README): four decoder sizes trained alike on 40 procedural chairs
 # (150 epochs), each evaluated on 10 held-out chairs (400 steps of 2000 samples, meshes at 128^3).

@@ -40,7 +40,7 @@ optim:
   lr_code: 0.01
   lr_sim: 0.003       # chair 10000, true cameras: 0.001 left 0.016 of translation error (z), 0.003 0.005
   lr_final: 0.1       # cosine decay of both rates to this fraction at the last step
-  code_warmup: 30     # steps over which the code's rate ramps up from 0, so the similarity settles first (README)
+  code_warmup: 0      # steps over which the code's rate ramps up from 0 (README: a wash on 10 chairs)
   w_sil: 1.0
   w_miss: 1.0         # weight of missed mask pixels against false hits in the silhouette loss (README)
   w_depth: 1.0

@@ -15,7 +15,7 @@ Common overrides: prior=chair (or a folder)  optim.iters=200  optim.renderer=fas
   optim.image_side=96  ingest.max_frames=40  observe.depth_keep=10%  seed=0
   poses.threads=1 (COLMAP: seeded and repeatable; -1 uses every core, runs then differ)
   optim.start_candidates=24 (start from the best training code)  optim.w_miss=2
-  optim.code_warmup=0 (no ramp of the code's rate; the default 30 lets the similarity settle first)
+  optim.code_warmup=30 (the code's rate ramps up while the similarity settles; README)
 Sweeps: -m optim.iters=100,200 (Hydra multirun; hydra/launcher=joblib runs jobs in parallel).
 Bad input gets one line naming the file and exit code 2; finished stages stay on disk.
 """

@@ -1,6 +1,6 @@
 """The pipeline's quality table, measured by one command:
 
-    python -m pipeline.quality [--categories chair plane car] [--n 5] [--out docs/quality]
+    python -m pipeline.quality [--categories chair plane car] [--n 10 5 5] [--out docs/quality]
                                [--work outputs/quality] [-- dist-recon overrides ...]
 
 For each category, the first ``--n`` held-out seeds of its prior (``models/<cat>/config.yaml``,
@@ -103,6 +103,13 @@ def table(results: list[dict], ceilings: dict[str, list[float]]) -> str:
     return "\n".join(lines)
 
 
+def shape_counts(categories: list[str], n: list[int]) -> dict[str, int]:
+    """Held-out shapes per category from ``--n``: one count for every category, or one each."""
+    if len(n) not in (1, len(categories)):
+        raise ValueError(f"--n takes one count or one per category ({len(categories)}), got {len(n)}")
+    return dict(zip(categories, n * len(categories) if len(n) == 1 else n))
+
+
 def main(argv: list[str] | None = None) -> None:
     from rich.console import Console
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -111,7 +118,8 @@ def main(argv: list[str] | None = None) -> None:
     overrides = argv[argv.index("--") + 1:] if "--" in argv else []
     ap = argparse.ArgumentParser(prog="python -m pipeline.quality", description=__doc__.split("\n")[0])
     ap.add_argument("--categories", nargs="+", default=["chair", "plane", "car"])
-    ap.add_argument("--n", type=int, default=5, help="held-out shapes per category")
+    ap.add_argument("--n", type=int, nargs="+", default=[5],
+                    help="held-out shapes per category: one count for all, or one per --categories entry")
     ap.add_argument("--modes", nargs="+", default=list(MODES), choices=list(MODES))
     ap.add_argument("--scene", default="pmo_ground", help="scene preset (configs/scene/)")
     ap.add_argument("--jobs", type=int, default=1, help="reconstructions run side by side")
@@ -119,13 +127,17 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--work", default="outputs/quality")
     ap.add_argument("--out", default="docs/quality")
     a = ap.parse_args(argv[: argv.index("--")] if "--" in argv else argv)
+    try:
+        counts = shape_counts(a.categories, a.n)
+    except ValueError as e:
+        ap.error(str(e))
     console = Console(stderr=True)
     work = Path(a.work)
     ceilings, jobs = {}, []
     for cat in a.categories:
         cfg = OmegaConf.load(MODELS / cat / "config.yaml")
         lo, hi = cfg.prior.source.test_seeds
-        seeds = list(range(lo, hi))[: a.n]
+        seeds = list(range(lo, hi))[: counts[cat]]
         ceilings[cat] = ceiling(cat, seeds)
         jobs += [(cat, seed, mode) for seed in seeds for mode in a.modes]
     results = []

@@ -1,5 +1,7 @@
 """The quality table's arithmetic: medians, ratios, and a mode that did not run."""
-from pipeline.quality import table
+import pytest
+
+from pipeline.quality import shape_counts, table
 
 
 def _run(cat, mode, chamfer, seconds, used=40):
@@ -16,3 +18,10 @@ def test_table_medians_and_ratios():
 def test_table_with_one_mode_says_n_a_for_the_other():
     row = table([_run("car", "true cameras", 0.5, 90)], {"car": [0.25]}).splitlines()[2]
     assert row == "| car | 1 | 0.250 | 0.500 | 2.00x | n/a | n/a | 90 / n/a | n/a |"
+
+
+def test_shape_counts_one_for_all_or_one_each():
+    assert shape_counts(["chair", "plane", "car"], [5]) == {"chair": 5, "plane": 5, "car": 5}
+    assert shape_counts(["chair", "plane", "car"], [10, 5, 5]) == {"chair": 10, "plane": 5, "car": 5}
+    with pytest.raises(ValueError, match="one per category"):
+        shape_counts(["chair", "plane", "car"], [10, 5])
