@@ -175,16 +175,18 @@ def _params(init: dict, code0: torch.Tensor):
 
 
 def _optimizer(cfg, code, sim, delta=None):
-    """Adam; each group keeps its configured rate in ``base_lr`` (``_set_lr`` decays from it).
-    The similarity's translation moves in canonical units (its rate times the initial scale),
-    so a COLMAP world of any size converges alike."""
+    """Adam; each group keeps its configured rate in ``base_lr`` and the steps of its linear
+    warm-up in ``warmup`` (``_set_lr`` schedules from them). The similarity's translation moves
+    in canonical units (its rate times the initial scale), so a COLMAP world of any size
+    converges alike."""
     o = cfg.optim
-    groups = [{"params": [code], "base_lr": o.lr_code},
+    groups = [{"params": [code], "base_lr": o.lr_code, "warmup": o.code_warmup},
               {"params": [sim.log_scale, sim.rot], "base_lr": o.lr_sim},
               {"params": [sim.trans], "base_lr": o.lr_sim * float(sim.scale.detach())}]
     if delta is not None:
         groups.append({"params": [delta], "base_lr": o.lr_cam})
     for g in groups:
+        g.setdefault("warmup", 0)
         g["lr"] = g["base_lr"]
     return torch.optim.Adam(groups)
 
@@ -197,14 +199,14 @@ def _camera_delta(cfg, n_views: int):
 
 def _set_lr(cfg, opt, it: int) -> None:
     """Cosine decay from the configured rates to ``lr_final`` times them at the last step: the
-    late steps average out the noise of the few views and rays each step sees. With
-    ``code_warmup`` the code's rate (the first group) also ramps up linearly from 0 over that
-    many steps, so that the similarity settles before the shape bends to a misaligned view."""
+    late steps average out the noise of the few views and rays each step sees. A group with a
+    ``warmup`` (the code's, ``code_warmup``) also ramps up linearly from 0 over that many steps,
+    so that the similarity settles before the shape bends to a misaligned view."""
     o = cfg.optim
     k = o.lr_final + (1 - o.lr_final) * 0.5 * (1 + np.cos(np.pi * it / max(1, o.iters - 1)))
-    for i, g in enumerate(opt.param_groups):
-        warm = min(1.0, it / o.code_warmup) if i == 0 and o.code_warmup > 0 else 1.0
-        g["lr"] = g["base_lr"] * k * warm
+    for g in opt.param_groups:
+        n = g.get("warmup", 0)  # checkpoints from before the warm-up carry no such key
+        g["lr"] = g["base_lr"] * k * (min(1.0, it / n) if n > 0 else 1.0)
 
 
 def _state(code, sim, delta) -> dict:
@@ -301,8 +303,9 @@ def start_candidates(codes: torch.Tensor, k: int, seed: int) -> list[int]:
 def _start_code(cfg, prob: Problem, init: dict) -> tuple[torch.Tensor, dict | None]:
     """The code the fit starts from: the aligned mean code or, with ``start_candidates`` > 0
     and training codes in the prior, whichever of the mean code and that many training codes
-    has the best silhouette IoU over the validation views at the aligned similarity. Where a fit ends depends on where it starts (README: of three chairs
-    two end better from the chosen training code, one worse)."""
+    has the best silhouette IoU over the validation views at the aligned similarity. Where a
+    fit ends depends on where it starts (README: of three chairs two end better from the
+    chosen training code, one worse)."""
     mean = torch.tensor(init["code"], dtype=torch.float32)
     k, codes = cfg.optim.start_candidates, prob.prior.codes
     if not k or codes is None or prob.masks is None:

@@ -175,11 +175,16 @@ def test_start_candidates_take_one_code_per_cluster():
 
 def test_code_warmup_ramps_only_the_code_rate():
     from omegaconf import OmegaConf
-    from pipeline.optimize import _set_lr
-    code, other = torch.zeros(3, requires_grad=True), torch.zeros(3, requires_grad=True)
-    opt = torch.optim.Adam([{"params": [code], "base_lr": 0.01}, {"params": [other], "base_lr": 0.003}])
+    from dist_core.camera import Sim3
+    from pipeline.optimize import _optimizer, _set_lr
+    code = torch.zeros(3, requires_grad=True)
+    sim = Sim3.identity()
+    for p in sim.parameters():
+        p.requires_grad_(True)
     for warm in (0, 10):
-        cfg = OmegaConf.create({"optim": {"iters": 100, "lr_final": 0.1, "code_warmup": warm}})
+        cfg = OmegaConf.create({"optim": {"iters": 100, "lr_final": 0.1, "code_warmup": warm,
+                                          "lr_code": 0.01, "lr_sim": 0.003}})
+        opt = _optimizer(cfg, code, sim)
         for it, frac in ((0, 0.0), (5, 0.5), (10, 1.0), (50, 1.0)):
             _set_lr(cfg, opt, it)
             k = 0.1 + 0.9 * 0.5 * (1 + np.cos(np.pi * it / 99))  # the cosine decay alone
