@@ -122,6 +122,13 @@ def holed_agreement(verts: np.ndarray, faces: np.ndarray, drop: float = 0.1, n: 
     return float((inside(verts, kept, p, part_labels(kept, len(verts))) == truth).mean())
 
 
+def _shape_near_points(shape, n: int, seed: int) -> np.ndarray:
+    """DeepSDF's near-surface samples [n, 3] of a mesh shape (its visible faces)."""
+    rng = np.random.default_rng(seed)
+    s = shape.surface_points((n + 1) // 2, seed=seed)
+    return np.concatenate([s + rng.normal(scale=sd, size=s.shape) for sd in NEAR_STD])[:n]
+
+
 def visibility_agreement(shape, n: int = 8000, seed: int = 0, rays: int = 64,
                          inside_below: float = 0.05, decisive_above: float = 0.25) -> dict:
     """Winding-number sign of a mesh shape's near-surface samples against a visibility vote
@@ -134,9 +141,7 @@ def visibility_agreement(shape, n: int = 8000, seed: int = 0, rays: int = 64,
     """
     from pipeline.shapes.winding import inside, visibility_outside
 
-    rng = np.random.default_rng(seed)
-    s = shape.surface_points((n + 1) // 2, seed=seed)
-    p = np.concatenate([s + rng.normal(scale=sd, size=s.shape) for sd in NEAR_STD])[:n]
+    p = _shape_near_points(shape, n, seed)
     win = inside(shape.verts, shape.faces, p, shape.labels)
     esc = visibility_outside(shape.verts, shape.faces, p, n_rays=rays, seed=seed + 1)
     dec = (esc == 0) | (esc >= decisive_above)
@@ -146,29 +151,52 @@ def visibility_agreement(shape, n: int = 8000, seed: int = 0, rays: int = 64,
             "win_inside_vote_outside": float((win & ~vote).mean())}
 
 
+def parity_agreement(shape, n: int = 8000, seed: int = 0, rays: int = 32) -> dict:
+    """Winding-number sign of a mesh shape's near-surface samples (the same points as
+    :func:`visibility_agreement`) against the ray-parity vote (``winding.parity_odd``: inside
+    when some body is crossed an odd number of times by more than half of ``rays`` rays).
+
+    Returns {"agree": all samples, "close": the share whose vote is within 0.4-0.6 (a hole
+    or a sheet subtending about half of the directions, where either sign is defensible)}.
+    """
+    from pipeline.shapes.winding import inside, parity_odd
+
+    p = _shape_near_points(shape, n, seed)
+    win = inside(shape.verts, shape.faces, p, shape.labels)
+    odd = parity_odd(shape.verts, shape.faces, p, shape.labels, n_rays=rays, seed=seed + 2).max(1)
+    return {"agree": float(((odd > 0.5) == win).mean()), "close": float(((odd >= 0.4) & (odd <= 0.6)).mean())}
+
+
 def _check_signs(args) -> None:
-    """Prints the agreement table as Markdown (for the README)."""
+    """Prints the agreement tables as Markdown (for the README)."""
     from pipeline.shapes import procedural
     from pipeline.shapes.meshes import list_meshes, load_shape
 
-    print("| shape | reference | agree | agree (decisive votes) | decisive share | inside by winding, outside by vote |")
-    print("|---|---|---|---|---|---|")
+    print("| shape, 10% of faces removed | agreement with the closed mesh's exact sign |")
+    print("|---|---|")
     for cat in procedural.CATEGORIES:
         v, f = procedural.make(cat, 0).mesh(128)
-        print(f"| {cat}-00000, 10% of faces removed | closed mesh (exact) | "
-              f"{holed_agreement(v, f, n=args.n):.4f} | | | |")
+        print(f"| {cat}-00000 | {holed_agreement(v, f, n=args.n):.4f} |")
+    print()
+    print("| real mesh | parity vote | parity vote within 0.4-0.6 | visibility vote | visibility vote, "
+          "decisive | decisive share | inside by winding, outside by visibility |")
+    print("|---|---|---|---|---|---|---|")
     rows = []
     for folder in args.real:
         for path in list_meshes(folder):
-            r = visibility_agreement(load_shape(path, "real"), n=args.n)
+            shape = load_shape(path, "real")
+            r = {**{f"p_{k}": v for k, v in parity_agreement(shape, n=args.n).items()},
+                 **visibility_agreement(shape, n=args.n)}
             rows.append(r)
-            print(f"| {Path(folder).name}/{path.stem} | visibility vote | {r['agree']:.4f} | "
-                  f"{r['agree_decisive']:.4f} | {r['decisive']:.3f} | {r['win_inside_vote_outside']:.4f} |")
+            print(f"| {Path(folder).name}/{path.stem} | {r['p_agree']:.4f} | {r['p_close']:.4f} | "
+                  f"{r['agree']:.4f} | {r['agree_decisive']:.4f} | {r['decisive']:.3f} | "
+                  f"{r['win_inside_vote_outside']:.4f} |")
     if rows:
         m = {k: np.mean([r[k] for r in rows]) for k in rows[0]}
-        md = np.median([r["agree"] for r in rows])
-        print(f"| {len(rows)} real meshes: mean (median) | visibility vote | {m['agree']:.4f} ({md:.4f}) | "
-              f"{m['agree_decisive']:.4f} | {m['decisive']:.3f} | {m['win_inside_vote_outside']:.4f} |")
+        md = {k: np.median([r[k] for r in rows]) for k in ("p_agree", "agree")}
+        print(f"| {len(rows)} meshes: mean (median) | {m['p_agree']:.4f} ({md['p_agree']:.4f}) | "
+              f"{m['p_close']:.4f} | {m['agree']:.4f} ({md['agree']:.4f}) | {m['agree_decisive']:.4f} | "
+              f"{m['decisive']:.3f} | {m['win_inside_vote_outside']:.4f} |")
 
 
 def main(argv: list[str] | None = None) -> None:

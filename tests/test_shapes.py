@@ -19,7 +19,7 @@ from pipeline.sdf_samples import SamplingConfig
 from pipeline.shapes import CATEGORIES, VARIANTS, list_meshes, load_shape, make
 from pipeline.shapes.meshes import load_mesh, part_labels
 from pipeline.shapes.primitives import BUFFER, Cone, Cylinder, RoundCone, rotation
-from pipeline.shapes.winding import inside, winding_numbers
+from pipeline.shapes.winding import inside, parity_odd, winding_numbers
 
 ROOT = Path(__file__).resolve().parents[1]
 REAL = ROOT.parent / "shared" / "data" / "shapes"
@@ -163,6 +163,39 @@ def test_double_sided_and_inverted_parts(tmp_path):
     np.testing.assert_array_equal(inside(v, f, q, part_labels(f, len(v))), [True, True, False, False])
 
 
+def test_parity_vote_on_closed_open_and_overlapping_boxes():
+    """Closed form: from the centre of a cube with its top removed, the top subtends 1/6 of
+    the sphere of directions, so 5/6 of the rays cross the box an odd number of times."""
+    box = trimesh.creation.box((1, 1, 1))
+    top = box.face_normals[:, 1] > 0.5
+    q = np.array([[0.0, 0, 0], [0.0, 0, 2.0]])
+    closed = parity_odd(box.vertices, box.faces, q, n_rays=4000, seed=1)[:, 0]
+    np.testing.assert_array_equal(closed, [1.0, 0.0])
+    open_top = parity_odd(box.vertices, box.faces[~top], q, n_rays=4000, seed=1)[:, 0]
+    assert open_top[0] == pytest.approx(5 / 6, abs=0.02) and open_top[1] <= 0.02
+    # Two overlapping parts: the shared region is crossed twice by every ray (even) for the
+    # mesh as a whole, once per part: inside.
+    other = box.copy()
+    other.apply_translation((0.5, 0.2, 0.1))  # no coplanar faces
+    both = trimesh.util.concatenate([box, other])
+    lab = np.repeat([0, 1], len(box.faces))
+    mid = np.array([[0.25, 0, 0]])
+    np.testing.assert_array_equal(parity_odd(both.vertices, both.faces, mid, lab, n_rays=64)[0], [1.0, 1.0])
+    assert parity_odd(both.vertices, both.faces, mid, n_rays=64)[0, 0] == 0.0
+
+
+def test_parity_vote_matches_the_exact_sign_of_a_closed_mesh(chair_mesh):
+    v, f = chair_mesh
+    p = sdf_samples.near_surface_points(v, f, 4000, seed=0)
+    import open3d as o3d
+    import open3d.core as o3c
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3c.Tensor(v.astype(np.float32)), o3c.Tensor(f.astype(np.uint32)))
+    ref = scene.compute_signed_distance(o3c.Tensor(p.astype(np.float32))).numpy() < 0
+    assert ((parity_odd(v, f, p)[:, 0] > 0.5) == ref).mean() >= 0.999
+
+
 @pytest.mark.skipif(not REAL.is_dir(), reason="../shared/data not here")
 def test_real_mesh_signs_agree_with_visibility():
     s = load_shape(REAL / "chairs" / "ChairNoArms2.obj", "chair", -90)
@@ -177,9 +210,12 @@ def test_real_mesh_signs_agree_with_visibility():
 def test_the_worst_real_mesh_disagrees_only_where_the_vote_sees_through_an_opening():
     # ChairArms6's seat is a shell open underneath: inside by winding number, while some of
     # the vote's rays leave through the opening. (README: the sign table.)
-    r = sdf_samples.visibility_agreement(load_shape(REAL / "chairs" / "ChairArms6.obj", "chair"), n=3000)
+    shape = load_shape(REAL / "chairs" / "ChairArms6.obj", "chair")
+    r = sdf_samples.visibility_agreement(shape, n=3000)
     assert r["agree"] < 0.95 and r["agree_decisive"] > 0.99
     assert r["win_inside_vote_outside"] >= 0.95 * (1 - r["agree"])
+    # The parity vote counts crossings, not escapes: the opening's rays are a minority.
+    assert sdf_samples.parity_agreement(shape, n=3000)["agree"] >= 0.98
 
 
 # -- sample files -----------------------------------------------------------------------------

@@ -1,5 +1,5 @@
-"""Inside/outside for open meshes: generalized winding numbers (Jacobson et al. 2013) and an
-independent visibility vote.
+"""Inside/outside for open meshes: generalized winding numbers (Jacobson et al. 2013) and two
+independent references, a visibility vote and a ray-parity vote.
 
 The winding number of a point q is the signed solid angle the surface subtends at q over
 4 pi: 1 inside a closed, outward-oriented surface, 0 outside, and on an open surface it
@@ -24,7 +24,7 @@ import math
 import numpy as np
 import torch
 
-__all__ = ["winding_numbers", "inside", "visibility_outside"]
+__all__ = ["winding_numbers", "inside", "visibility_outside", "parity_odd"]
 
 
 def _split(points: np.ndarray, idx: np.ndarray, leaf: int) -> list[np.ndarray]:
@@ -143,4 +143,52 @@ def visibility_outside(verts: np.ndarray, faces: np.ndarray, points: np.ndarray,
         rays = np.concatenate([np.repeat(p, n_rays, 0), np.tile(dirs, (len(p), 1))], 1)
         t = scene.cast_rays(o3c.Tensor(rays.astype(np.float32)))["t_hit"].numpy()
         out[s : s + len(p)] = np.isinf(t).reshape(len(p), n_rays).mean(1)
+    return out
+
+
+def parity_odd(verts: np.ndarray, faces: np.ndarray, points: np.ndarray,
+               labels: np.ndarray | None = None, n_rays: int = 32, seed: int = 0,
+               chunk: int = 1 << 20) -> np.ndarray:
+    """Fraction [P, B] of ``n_rays`` random rays from each point that cross body b an odd
+    number of times (Open3D/Embree, every hit listed): Nooruddin and Turk's (2003) parity
+    vote over many directions, an inside/outside reference for polygon soup.
+
+    One ray's parity is wrong wherever it leaves through a hole; a majority over directions
+    is right as long as the holes subtend less than half of them. It uses only crossing
+    counts, neither solid angles nor the orientation of the triangles (which the winding
+    number sums), and it calls a point outside in a concave pocket however few rays escape
+    (where the visibility vote errs). Per body, as the winding number, so that overlapping
+    parts do not cancel; a point is inside when some body's fraction exceeds 0.5.
+    """
+    import open3d as o3d
+    import open3d.core as o3c
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3c.Tensor(np.asarray(verts, np.float32)),
+                        o3c.Tensor(np.asarray(faces, np.uint32)))
+    lab = np.zeros(len(faces), np.int64) if labels is None else np.asarray(labels, np.int64)
+    n_body = int(lab.max()) + 1 if len(lab) else 1
+    rng = np.random.default_rng(seed)
+    dirs = rng.normal(size=(n_rays, 3))
+    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
+    pts = np.asarray(points, np.float32)
+    out = np.empty((len(pts), n_body))
+    step = max(1, chunk // n_rays)
+    for s in range(0, len(pts), step):
+        p = pts[s : s + step]
+        rays = np.concatenate([np.repeat(p, n_rays, 0), np.tile(dirs, (len(p), 1))], 1)
+        hits = scene.list_intersections(o3c.Tensor(rays.astype(np.float32)))
+        ray = hits["ray_ids"].numpy().astype(np.int64)
+        body = lab[hits["primitive_ids"].numpy().astype(np.int64)]
+        t = hits["t_hit"].numpy()
+        # A ray through a shared edge or vertex is reported once per triangle there: one
+        # crossing. Hits of one body on one ray closer than 1e-6 count once.
+        order = np.lexsort((t, body, ray))
+        ray, body, t = ray[order], body[order], t[order]
+        dup = np.zeros(len(t), bool)
+        dup[1:] = (ray[1:] == ray[:-1]) & (body[1:] == body[:-1]) & (t[1:] - t[:-1] < 1e-6)
+        keep = ~dup
+        counts = np.bincount(ray[keep] * n_body + body[keep], minlength=len(rays) * n_body)
+        odd = (counts.reshape(len(p), n_rays, n_body) % 2).mean(1)
+        out[s : s + len(p)] = odd
     return out
