@@ -10,9 +10,9 @@ source:
       long_axis_x: true                      # tables have no front: long side along x
       validation: [Table1, Table11]
       repeat: 5                              # 6 real among 200 procedural: drawn 5x per epoch
-decoder:                       # sized from the README's accuracy/time table
+decoder:                       # README: 6x256 against 6x192 and 8x256 on tables
   code_size: 64
-  dims: [192, 192, 192, 192, 192, 192]
+  dims: [256, 256, 256, 256, 256, 256]
   latent_in: [3]
   dropout_prob: 0.0
   weight_norm: true
@@ -22,12 +22,12 @@ samples:
   seed: 0
   surface_resolution: 128
 training:
-  epochs: 500                  # 300 underfit (train-code median 13.4, held-out 2.41)
+  epochs: 400                  # 6x256 fits 400 in ~32 min (6x192: 500 in ~30)
   scenes_per_batch: 16
   samples_per_scene: 2048
   lr_decoder: 5.0e-4
   lr_codes: 1.0e-3
-  lr_halve_every: 125
+  lr_halve_every: 100
   clamp: 0.1
   code_reg: 1.0e-4
   code_reg_ramp: 25

@@ -20,12 +20,12 @@ prior:
   decoder:
     code_size: 64
     dims:
-    - 192
-    - 192
-    - 192
-    - 192
-    - 192
-    - 192
+    - 256
+    - 256
+    - 256
+    - 256
+    - 256
+    - 256
     latent_in:
     - 3
     dropout_prob: 0.0
@@ -36,12 +36,12 @@ prior:
     seed: 0
     surface_resolution: 128
   training:
-    epochs: 500
+    epochs: 400
     scenes_per_batch: 16
     samples_per_scene: 2048
     lr_decoder: 0.0005
     lr_codes: 0.001
-    lr_halve_every: 125
+    lr_halve_every: 100
     clamp: 0.1
     code_reg: 0.0001
     code_reg_ramp: 25
@@ -67,6 +67,6 @@ prior:
     resolution: 128
     chamfer_points: 30000
     grid: 8
-out: /work/table_new
+out: /work/exp/tab/D
 cache: ~/.cache/dist-recon/sdf_samples
 resume: true

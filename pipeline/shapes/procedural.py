@@ -29,7 +29,7 @@ VARIANTS: dict[str, dict[str, tuple]] = {
     "chair": {"arms": ("none", "open", "panel"), "back": ("solid", "slatted", "rails"),
               "legs": ("straight", "turned", "tapered")},
     "table": {"top": ("rect", "round"), "base": ("legs", "pedestal"),
-              "support": ("straight", "turned", "tapered", "disc", "cross", "splayed")},  # legs or foot
+              "support": ("straight", "turned", "tapered", "disc", "cross", "splayed", "bent")},  # legs or foot
     "sofa": {"seats": (1, 2, 3), "arms": ("box", "rolled", "thin", "none"),
              "cushions": ("none", "seat", "seat_back")},
     "plane": {"wings": ("straight", "swept"), "engines": (0, 2, 4), "tail": ("conventional", "t_tail")},
@@ -194,7 +194,7 @@ def table(rng: np.random.Generator) -> tuple[Parts, dict]:
     else:
         cr = _u(rng, 0.04, 0.09)
         P.cylinder(cr, (H - tt) / 2 + 0.01, (0, (H - tt) / 2, 0))
-        foot = _pick(rng, ("disc", "cross", "splayed"))
+        foot = _pick(rng, ("disc", "cross", "splayed"), p=[0.25, 0.25, 0.5])  # most real pedestals stand on feet
         span = min(reach) * _u(rng, 0.55, 0.8)
         if foot == "disc":
             P.cylinder(span, 0.022, (0, 0.022, 0), rounding=0.01)
@@ -203,10 +203,23 @@ def table(rng: np.random.Generator) -> tuple[Parts, dict]:
                 P.box((span, 0.025, 0.03), (0, 0.025, 0), R=rotation("y", ang), rounding=0.01)
         else:  # three or four feet sloping from low on the column to the floor (tripod tables)
             n, y0 = int(rng.integers(3, 5)), _u(rng, 0.12, 0.3) * (H - tt)
+            # Real tripods bend their feet: a knee above the straight slope bows them out
+            # ("spider" feet), one below it drops steeply and then runs along the floor.
+            # Drawn last, so tables without splayed feet keep their shapes.
+            bent = bool(rng.random() < 0.6)
+            kx, ky = _u(rng, 0.35, 0.6), _u(rng, 0.15, 0.85)
             for k in range(n):
                 a = 2 * math.pi * k / n + math.pi / 2
-                P.round_cone((0, y0, 0), (span * math.cos(a), 0.02, span * math.sin(a)),
-                             0.7 * cr, 0.02)
+                c, s_ = math.cos(a), math.sin(a)
+                tip = (span * c, 0.02, span * s_)
+                if bent:
+                    knee = (kx * span * c, ky * y0 + 0.02, kx * span * s_)
+                    rk = 0.02 + 0.5 * (0.7 * cr - 0.02)
+                    P.round_cone((0, y0, 0), knee, 0.7 * cr, rk)
+                    P.round_cone(knee, tip, rk, 0.02)
+                else:
+                    P.round_cone((0, y0, 0), tip, 0.7 * cr, 0.02)
+            foot = "bent" if bent else foot
         leg_style = foot
     return P, {"top": top, "base": base, "support": leg_style, "apron": apron, "shelf": shelf,
                "height": H}
