@@ -205,7 +205,7 @@ def table(rng: np.random.Generator) -> tuple[Parts, dict]:
             n, y0 = int(rng.integers(3, 5)), _u(rng, 0.12, 0.3) * (H - tt)
             # Real tripods bend their feet: a knee above the straight slope bows them out
             # ("spider" feet), one below it drops steeply and then runs along the floor.
-            # Drawn last, so tables without splayed feet keep their shapes.
+            # Drawn last: tables on legs keep their shapes (pedestals changed with the foot mix).
             bent = bool(rng.random() < 0.6)
             kx, ky = _u(rng, 0.35, 0.6), _u(rng, 0.15, 0.85)
             for k in range(n):
