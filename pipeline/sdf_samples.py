@@ -96,11 +96,15 @@ def load(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
 
 # -- sign agreement ---------------------------------------------------------------------------
 
+def _perturbed(surf: np.ndarray, n: int, seed: int) -> np.ndarray:
+    """Surface points [(n + 1) // 2, 3] moved by DeepSDF's two noise scales -> [n, 3]."""
+    rng = np.random.default_rng(seed)
+    return np.concatenate([surf + rng.normal(scale=sd, size=surf.shape) for sd in NEAR_STD])[:n]
+
+
 def near_surface_points(verts: np.ndarray, faces: np.ndarray, n: int, seed: int = 0) -> np.ndarray:
     """DeepSDF's near-surface samples [n, 3] of a mesh (both perturbation scales)."""
-    rng = np.random.default_rng(seed)
-    s = sample_surface(verts, faces, (n + 1) // 2, seed=seed)
-    return np.concatenate([s + rng.normal(scale=sd, size=s.shape) for sd in NEAR_STD])[:n]
+    return _perturbed(sample_surface(verts, faces, (n + 1) // 2, seed=seed), n, seed)
 
 
 def holed_agreement(verts: np.ndarray, faces: np.ndarray, drop: float = 0.1, n: int = 20000,
@@ -122,15 +126,18 @@ def holed_agreement(verts: np.ndarray, faces: np.ndarray, drop: float = 0.1, n: 
     return float((inside(verts, kept, p, part_labels(kept, len(verts))) == truth).mean())
 
 
-def _shape_near_points(shape, n: int, seed: int) -> np.ndarray:
-    """DeepSDF's near-surface samples [n, 3] of a mesh shape (its visible faces)."""
-    rng = np.random.default_rng(seed)
-    s = shape.surface_points((n + 1) // 2, seed=seed)
-    return np.concatenate([s + rng.normal(scale=sd, size=s.shape) for sd in NEAR_STD])[:n]
+def near_signs(shape, n: int = 8000, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """DeepSDF's near-surface samples [n, 3] of a mesh shape (its visible faces) and their
+    winding-number sign [n] (True inside): what the agreement functions compare."""
+    from pipeline.shapes.winding import inside
+
+    p = _perturbed(shape.surface_points((n + 1) // 2, seed=seed), n, seed)
+    return p, inside(shape.verts, shape.faces, p, shape.labels)
 
 
 def visibility_agreement(shape, n: int = 8000, seed: int = 0, rays: int = 64,
-                         inside_below: float = 0.05, decisive_above: float = 0.25) -> dict:
+                         inside_below: float = 0.05, decisive_above: float = 0.25,
+                         near: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
     """Winding-number sign of a mesh shape's near-surface samples against a visibility vote
     (a point is inside when at most ``inside_below`` of ``rays`` random rays escape).
 
@@ -138,11 +145,11 @@ def visibility_agreement(shape, n: int = 8000, seed: int = 0, rays: int = 64,
     escapes, or at least ``decisive_above`` do), "decisive": their share, "win_inside_vote_outside":
     the share of samples inside by winding number that the vote puts outside (points in a shell
     with an opening, such as a seat open underneath, which some rays leave through)}.
+    ``near``: :func:`near_signs` of the same ``shape``, ``n`` and ``seed``, when already computed.
     """
-    from pipeline.shapes.winding import inside, visibility_outside
+    from pipeline.shapes.winding import visibility_outside
 
-    p = _shape_near_points(shape, n, seed)
-    win = inside(shape.verts, shape.faces, p, shape.labels)
+    p, win = near or near_signs(shape, n, seed)
     esc = visibility_outside(shape.verts, shape.faces, p, n_rays=rays, seed=seed + 1)
     dec = (esc == 0) | (esc >= decisive_above)
     vote = esc <= inside_below
@@ -151,18 +158,19 @@ def visibility_agreement(shape, n: int = 8000, seed: int = 0, rays: int = 64,
             "win_inside_vote_outside": float((win & ~vote).mean())}
 
 
-def parity_agreement(shape, n: int = 8000, seed: int = 0, rays: int = 32) -> dict:
+def parity_agreement(shape, n: int = 8000, seed: int = 0, rays: int = 32,
+                     near: tuple[np.ndarray, np.ndarray] | None = None) -> dict:
     """Winding-number sign of a mesh shape's near-surface samples (the same points as
     :func:`visibility_agreement`) against the ray-parity vote (``winding.parity_odd``: inside
     when some body is crossed an odd number of times by more than half of ``rays`` rays).
 
     Returns {"agree": all samples, "close": the share whose vote is within 0.4-0.6 (a hole
     or a sheet subtending about half of the directions, where either sign is defensible)}.
+    ``near`` as in :func:`visibility_agreement`.
     """
-    from pipeline.shapes.winding import inside, parity_odd
+    from pipeline.shapes.winding import parity_odd
 
-    p = _shape_near_points(shape, n, seed)
-    win = inside(shape.verts, shape.faces, p, shape.labels)
+    p, win = near or near_signs(shape, n, seed)
     odd = parity_odd(shape.verts, shape.faces, p, shape.labels, n_rays=rays, seed=seed + 2).max(1)
     return {"agree": float(((odd > 0.5) == win).mean()), "close": float(((odd >= 0.4) & (odd <= 0.6)).mean())}
 
@@ -185,8 +193,9 @@ def _check_signs(args) -> None:
     for folder in args.real:
         for path in list_meshes(folder):
             shape = load_shape(path, "real")
-            r = {**{f"p_{k}": v for k, v in parity_agreement(shape, n=args.n).items()},
-                 **visibility_agreement(shape, n=args.n)}
+            near = near_signs(shape, args.n)  # the winding numbers, once for both votes
+            r = {**{f"p_{k}": v for k, v in parity_agreement(shape, n=args.n, near=near).items()},
+                 **visibility_agreement(shape, n=args.n, near=near)}
             rows.append(r)
             print(f"| {Path(folder).name}/{path.stem} | {r['p_agree']:.4f} | {r['p_close']:.4f} | "
                   f"{r['agree']:.4f} | {r['agree_decisive']:.4f} | {r['decisive']:.3f} | "

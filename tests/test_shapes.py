@@ -211,11 +211,12 @@ def test_the_worst_real_mesh_disagrees_only_where_the_vote_sees_through_an_openi
     # ChairArms6's seat is a shell open underneath: inside by winding number, while some of
     # the vote's rays leave through the opening. (README: the sign table.)
     shape = load_shape(REAL / "chairs" / "ChairArms6.obj", "chair")
-    r = sdf_samples.visibility_agreement(shape, n=3000)
+    near = sdf_samples.near_signs(shape, n=3000)
+    r = sdf_samples.visibility_agreement(shape, n=3000, near=near)
     assert r["agree"] < 0.95 and r["agree_decisive"] > 0.99
     assert r["win_inside_vote_outside"] >= 0.95 * (1 - r["agree"])
     # The parity vote counts crossings, not escapes: the opening's rays are a minority.
-    assert sdf_samples.parity_agreement(shape, n=3000)["agree"] >= 0.98
+    assert sdf_samples.parity_agreement(shape, n=3000, near=near)["agree"] >= 0.98
 
 
 # -- sample files -----------------------------------------------------------------------------

@@ -120,12 +120,10 @@ def inside(verts: np.ndarray, faces: np.ndarray, points: np.ndarray,
     return np.abs(winding_numbers(verts, faces, points, labels)).max(1) > 0.5
 
 
-def visibility_outside(verts: np.ndarray, faces: np.ndarray, points: np.ndarray,
-                       n_rays: int = 64, seed: int = 0, chunk: int = 1 << 21) -> np.ndarray:
-    """Fraction [P] of ``n_rays`` random rays from each point that escape the mesh without
-    hitting it (Open3D/Embree ray casting). An independent inside/outside reference: a point
-    inside a part sees surface in (nearly) every direction, one outside sees the sky in a
-    good share of them, whatever the orientation of the triangles."""
+def _ray_batches(verts: np.ndarray, faces: np.ndarray, points: np.ndarray, n_rays: int,
+                 seed: int, chunk: int):
+    """The mesh's Open3D scene and, per chunk of points, (first point, points in the chunk,
+    rays [count * n_rays, 6]): the same ``n_rays`` random unit directions from every point."""
     import open3d as o3d
     import open3d.core as o3c
 
@@ -136,13 +134,23 @@ def visibility_outside(verts: np.ndarray, faces: np.ndarray, points: np.ndarray,
     dirs = rng.normal(size=(n_rays, 3))
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
     pts = np.asarray(points, np.float32)
-    out = np.empty(len(pts))
     step = max(1, chunk // n_rays)
     for s in range(0, len(pts), step):
         p = pts[s : s + step]
         rays = np.concatenate([np.repeat(p, n_rays, 0), np.tile(dirs, (len(p), 1))], 1)
-        t = scene.cast_rays(o3c.Tensor(rays.astype(np.float32)))["t_hit"].numpy()
-        out[s : s + len(p)] = np.isinf(t).reshape(len(p), n_rays).mean(1)
+        yield scene, s, len(p), o3c.Tensor(rays.astype(np.float32))
+
+
+def visibility_outside(verts: np.ndarray, faces: np.ndarray, points: np.ndarray,
+                       n_rays: int = 64, seed: int = 0, chunk: int = 1 << 21) -> np.ndarray:
+    """Fraction [P] of ``n_rays`` random rays from each point that escape the mesh without
+    hitting it (Open3D/Embree ray casting). An independent inside/outside reference: a point
+    inside a part sees surface in (nearly) every direction, one outside sees the sky in a
+    good share of them, whatever the orientation of the triangles."""
+    out = np.empty(len(points))
+    for scene, s, m, rays in _ray_batches(verts, faces, points, n_rays, seed, chunk):
+        t = scene.cast_rays(rays)["t_hit"].numpy()
+        out[s : s + m] = np.isinf(t).reshape(m, n_rays).mean(1)
     return out
 
 
@@ -160,24 +168,11 @@ def parity_odd(verts: np.ndarray, faces: np.ndarray, points: np.ndarray,
     (where the visibility vote errs). Per body, as the winding number, so that overlapping
     parts do not cancel; a point is inside when some body's fraction exceeds 0.5.
     """
-    import open3d as o3d
-    import open3d.core as o3c
-
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3c.Tensor(np.asarray(verts, np.float32)),
-                        o3c.Tensor(np.asarray(faces, np.uint32)))
     lab = np.zeros(len(faces), np.int64) if labels is None else np.asarray(labels, np.int64)
     n_body = int(lab.max()) + 1 if len(lab) else 1
-    rng = np.random.default_rng(seed)
-    dirs = rng.normal(size=(n_rays, 3))
-    dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
-    pts = np.asarray(points, np.float32)
-    out = np.empty((len(pts), n_body))
-    step = max(1, chunk // n_rays)
-    for s in range(0, len(pts), step):
-        p = pts[s : s + step]
-        rays = np.concatenate([np.repeat(p, n_rays, 0), np.tile(dirs, (len(p), 1))], 1)
-        hits = scene.list_intersections(o3c.Tensor(rays.astype(np.float32)))
+    out = np.empty((len(points), n_body))
+    for scene, s, m, rays in _ray_batches(verts, faces, points, n_rays, seed, chunk):
+        hits = scene.list_intersections(rays)
         ray = hits["ray_ids"].numpy().astype(np.int64)
         body = lab[hits["primitive_ids"].numpy().astype(np.int64)]
         t = hits["t_hit"].numpy()
@@ -187,8 +182,6 @@ def parity_odd(verts: np.ndarray, faces: np.ndarray, points: np.ndarray,
         ray, body, t = ray[order], body[order], t[order]
         dup = np.zeros(len(t), bool)
         dup[1:] = (ray[1:] == ray[:-1]) & (body[1:] == body[:-1]) & (t[1:] - t[:-1] < 1e-6)
-        keep = ~dup
-        counts = np.bincount(ray[keep] * n_body + body[keep], minlength=len(rays) * n_body)
-        odd = (counts.reshape(len(p), n_rays, n_body) % 2).mean(1)
-        out[s : s + len(p)] = odd
+        counts = np.bincount(ray[~dup] * n_body + body[~dup], minlength=m * n_rays * n_body)
+        out[s : s + m] = (counts.reshape(m, n_rays, n_body) % 2).mean(1)
     return out
