@@ -39,7 +39,7 @@ demo: setup
 
 # The pipeline's quality table (README): pmo_ground scenes of held-out shapes, true cameras and COLMAP.
 quality: setup
-	$(PY) -m pipeline.quality --categories chair plane car --n 10 5 5 --out docs/quality
+	$(PY) -m pipeline.experiments.quality --categories chair plane car --n 10 5 5 --out docs/quality
 
 # What accuracy costs in time (README): four decoder sizes trained alike on 40 procedural chairs
 # (150 epochs), each evaluated on 10 held-out chairs (400 steps of 2000 samples, meshes at 128^3).
@@ -53,9 +53,9 @@ sizes: setup
 			"prior.source.meshes=[]" prior.training.epochs=150 prior.training.lr_halve_every=50 \
 			prior.training.threads=1 prior.eval.n_test=10 prior.eval.n_train=5 prior.eval.iters=400 \
 			prior.eval.samples_per_iter=2000 || exit 1; \
-		$(PY) -m pipeline.prior_eval --prior runs/sizes/chair-$$shape --threads 1 || exit 1; \
+		$(PY) -m pipeline.priors.evaluate --prior runs/sizes/chair-$$shape --threads 1 || exit 1; \
 	done
-	$(PY) -m pipeline.prior_eval --compare $(foreach s,$(SIZES),runs/sizes/chair-$(firstword $(subst :, ,$(s)))) | tee docs/decoder_sizes.md
+	$(PY) -m pipeline.priors.evaluate --compare $(foreach s,$(SIZES),runs/sizes/chair-$(firstword $(subst :, ,$(s)))) | tee docs/decoder_sizes.md
 
 clean:
 	rm -rf $(VENV) bench_out .pytest_cache

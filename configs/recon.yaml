@@ -1,5 +1,6 @@
-# dist-recon VIDEO_DIR [overrides]: see `dist-recon --help`.
+# dist-recon VIDEO_DIR [overrides]: see `dist-recon --help`. Every key and its type: pipeline/config.py.
 defaults:
+  - recon_schema
   - prior: chair      # configs/prior/<name>.yaml; the shipped weights are models/<prior.name>
   - _self_
 
@@ -30,7 +31,8 @@ align:
   views: 8
   image_side: 64
   hull_resolution: 64
-  renderer: fast
+  tracer:
+    preset: fast
 optim:
   iters: 150
   views_per_step: 4
@@ -40,18 +42,19 @@ optim:
   lr_code: 0.01
   lr_sim: 0.003       # chair 10000, true cameras: 0.001 left 0.016 of translation error (z), 0.003 0.005
   lr_final: 0.1       # cosine decay of both rates to this fraction at the last step
-  code_warmup: 0      # steps over which the code's rate ramps up from 0 (README: a wash on 10 chairs)
+  code_warmup: 0      # steps over which the code's rate ramps up from 0 (docs/reconstruction.md: a wash on 10 chairs)
   w_sil: 1.0
-  w_miss: 1.0         # weight of missed mask pixels against false hits in the silhouette loss (README)
+  w_miss: 1.0         # weight of missed mask pixels against false hits in the silhouette loss
   w_depth: 1.0
   w_photo: 0.0        # photometric warp to the nearest view (colour L1); 0: off
   w_code: 0.01
   refine_cameras: false  # per-camera pose updates (COLMAP's noise); optim/cameras.json
   lr_cam: 1.0e-4
   w_cam: 1.0
-  renderer: fast
-  gradient: implicit
-  start_candidates: 0 # >0: start from the best of the mean code and this many training codes (README)
+  tracer:
+    preset: fast
+    gradient: implicit
+  start_candidates: 0 # >0: start from the best of the mean code and this many training codes
   restarts: 0
   restart_iters: 10
   restart_sigma: 0.05
@@ -64,6 +67,8 @@ optim:
 export:
   resolution: 128
   overlays: 6
+  tracer:
+    preset: fast
 evaluate:
   n_points: 30000
 

@@ -1,43 +1,28 @@
 """dist_core: DeepSDF priors, cameras, DIST's differentiable sphere tracer, losses, meshing.
 
-Pure torch: no file IO beyond checkpoints, no configs, no printing. Submodules load on first
-use (PEP 562) so ``import dist_core`` stays cheap.
+Pure torch: no file IO beyond checkpoints, no configs, no printing.
 
     import dist_core as dc
     field = dc.analytic.Sphere(radius=0.5)
     cams = dc.Camera.look_at(eye, target, up, K, size=(H, W))
     out = dc.render(field, cams, dc.TracerConfig.preset("dist"))
 """
-import importlib
+from . import analytic, camera, decoder, field, losses, meshing, metrics, precision, rays, renderer, tracer
+from .camera import Camera, Sim3, SimilarityField, rotation_y_to, so3_exp, so3_log
+from .decoder import Decoder, DecoderSpec
+from .field import Field, QueryCounter
+from .meshing import export_mesh, marching_cubes, sample_surface
+from .metrics import chamfer, chamfer_meshes, iou
+from .precision import bf16_supported
+from .rays import ray_sphere
+from .renderer import RenderOutput, StepConfig, TracerConfig, render
+from .tracer import MarchConfig, trace
 
-_ATTRS = {
-    "Field": "field",
-    "Camera": "camera",
-    "Sim3": "camera",
-    "so3_exp": "camera",
-    "so3_log": "camera",
-    "SimilarityField": "camera",
-    "TracerConfig": "tracer",
-    "trace": "tracer",
-    "render": "renderer",
-    "RenderOutput": "renderer",
-    "Decoder": "decoder",
-    "DecoderSpec": "decoder",
-    "marching_cubes": "meshing",
-    "sample_surface": "meshing",
-    "export_mesh": "meshing",
-    "chamfer": "metrics",
-    "chamfer_meshes": "metrics",
-    "iou": "metrics",
-}
-_MODULES = {"analytic", "camera", "decoder", "field", "losses", "meshing", "metrics", "renderer", "tracer"}
-
-__all__ = sorted(set(_ATTRS) | _MODULES)
-
-
-def __getattr__(name):
-    if name in _MODULES:
-        return importlib.import_module(f".{name}", __name__)
-    if name in _ATTRS:
-        return getattr(importlib.import_module(f".{_ATTRS[name]}", __name__), name)
-    raise AttributeError(f"module 'dist_core' has no attribute {name!r}")
+__all__ = [
+    "Camera", "Decoder", "DecoderSpec", "Field", "MarchConfig", "QueryCounter", "RenderOutput", "Sim3",
+    "SimilarityField", "StepConfig", "TracerConfig", "bf16_supported", "chamfer", "chamfer_meshes",
+    "export_mesh", "iou", "marching_cubes", "ray_sphere", "render", "rotation_y_to", "sample_surface",
+    "so3_exp", "so3_log", "trace",
+    "analytic", "camera", "decoder", "field", "losses", "meshing", "metrics", "precision", "rays",
+    "renderer", "tracer",
+]

@@ -1,6 +1,6 @@
 """Pinhole cameras, rays, and the exponential maps used to optimise poses and similarities.
 
-Conventions (DESIGN.md, the same as OpenCV and COLMAP):
+Conventions (the same as OpenCV and COLMAP; docs/conventions.md):
 - intrinsics ``K = (fx, fy, cx, cy)`` in pixels; pixel (row i, column j) has its centre at
   ``(u, v) = (j + 0.5, i + 0.5)``;
 - world-to-camera ``x_c = R x_w + t``; camera axes x right, y down, z forward;
@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, replace
 
+import numpy as np
 import torch
 
 from .field import Field, marching
@@ -61,6 +62,20 @@ def so3_log(R: torch.Tensor) -> torch.Tensor:
         k = torch.where(((k * v).sum(-1, keepdim=True) < 0), -k, k)
         w = torch.where(near_pi[..., None], k * a[..., None], w)
     return w
+
+
+def rotation_y_to(u: np.ndarray) -> np.ndarray:
+    """A rotation [3, 3] taking the local y axis to the unit vector ``u`` [3]."""
+    y = np.array([0.0, 1.0, 0.0])
+    v = np.cross(y, u)
+    s, c = np.linalg.norm(v), float(y @ u)
+    if s < 1e-12:
+        # u = +-y: the cross product gives no axis; a half turn about x takes y to -y.
+        return np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
+    k = v / s
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    ang = math.atan2(s, c)
+    return np.eye(3) + math.sin(ang) * K + (1 - math.cos(ang)) * (K @ K)
 
 
 @dataclass
@@ -150,6 +165,20 @@ class Camera:
         R = torch.stack([x, y, z], dim=1)  # rows are camera axes in world coords
         t = -(R @ eye[..., None])[..., 0]
         return cls(cls.intrinsics(K, B, dtype), R, t, size)
+
+    @classmethod
+    def unit_sphere_views(cls, size: int, azimuths_deg=(35.0,), elevation_deg: float = 20.0,
+                          distance: float = 2.2) -> "Camera":
+        """Square ``size`` x ``size`` views of the origin, one per azimuth (degrees about y,
+        0 = on +z), y up, centres at ``distance``; the focal length makes the unit bounding
+        sphere just fit the frame (its silhouette touches the image's edges)."""
+        el = math.radians(elevation_deg)
+        azs = [math.radians(a) for a in azimuths_deg]
+        eyes = [[distance * math.cos(el) * math.sin(az), distance * math.sin(el), distance * math.cos(el) * math.cos(az)]
+                for az in azs]
+        half = math.asin(1.0 / distance)  # half the angle the unit sphere subtends
+        f = 0.5 * size / math.tan(half)
+        return cls.look_at(eyes, [0, 0, 0], [0, 1, 0], (f, f, size / 2, size / 2), (size, size))
 
     @classmethod
     def from_fov(cls, eye, target, up, fov_deg: float, size, dtype=torch.float32) -> "Camera":
@@ -268,6 +297,7 @@ class SimilarityField(Field):
         return SimilarityField(inner, frozen)
 
     def bounded(self, cfg, radius: float = 1.0):
-        """``cfg`` (a TracerConfig) bounded by the world image of the canonical sphere."""
+        """``cfg`` (a MarchConfig or TracerConfig, same type back) bounded by the world image
+        of the canonical sphere."""
         return replace(cfg, bound_radius=float(self.sim.scale.detach() * radius),
                        bound_center=tuple(float(v) for v in self.sim.trans.detach()))

@@ -43,7 +43,6 @@ __all__ = [
     "Decoder",
     "DecoderField",
     "MarchingDecoderField",
-    "bf16_supported",
 ]
 
 NETWORK_ARCH = "deep_sdf_decoder"
@@ -521,28 +520,3 @@ class MarchingDecoderField(Field):
                 h = y.relu_().to(self.dtype)
             out.append(torch.tanh(h.to(self.out_dtype)).squeeze(-1))
         return torch.cat(out) if len(out) != 1 else out[0]
-
-
-@functools.lru_cache(maxsize=None)
-def _cpu_has_bf16_isa() -> bool:
-    if "AVX512" not in torch.backends.cpu.get_cpu_capability():
-        return False
-    try:
-        with open("/proc/cpuinfo") as f:
-            for line in f:
-                if line.startswith("flags"):
-                    flags = set(line.split(":", 1)[1].split())
-                    return bool(flags & {"avx512_bf16", "amx_bf16"})
-    except OSError:
-        pass
-    return False
-
-
-def bf16_supported(device: torch.device | str = "cpu") -> bool:
-    """Whether bf16 matmuls are fast natively on ``device`` (CPU: AVX512-BF16 or AMX)."""
-    device = torch.device(device)
-    if device.type == "cuda":
-        return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
-    if device.type == "cpu":
-        return _cpu_has_bf16_isa()
-    return False

@@ -37,3 +37,20 @@ def marching(field, dtype: torch.dtype):
     """``field.for_marching(dtype)`` where the field has the hook (a plain torch module that
     is not a :class:`Field` may not), else the field itself."""
     return field.for_marching(dtype) if hasattr(field, "for_marching") else field
+
+
+class QueryCounter:
+    """Counts every point handed to the field: ``stats.queries`` is exact by construction.
+
+    Calls ``field`` on points [P, 3] (in chunks of at most ``chunk`` points) and returns
+    [P] in the points' dtype; ``n`` is the running total of points evaluated.
+    """
+
+    def __init__(self, field, chunk: int):
+        self.field, self.chunk, self.n = field, chunk, 0
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        self.n += x.shape[0]
+        if x.shape[0] <= self.chunk:
+            return self.field(x).to(x.dtype)
+        return torch.cat([self.field(c).to(x.dtype) for c in x.split(self.chunk)])

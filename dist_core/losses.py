@@ -20,7 +20,7 @@ def _mean(x: torch.Tensor, m: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
 
 
 def valid_depth(depth: torch.Tensor) -> torch.Tensor:
-    """Observed depth is missing where 0 or NaN (DESIGN.md)."""
+    """Where observed depth is valid: finite and positive (0 or NaN marks a missing value)."""
     return torch.isfinite(depth) & (depth > 0)
 
 

@@ -30,8 +30,35 @@ from dataclasses import dataclass
 import torch
 
 from .camera import Camera
-from .field import marching
-from .tracer import TracerConfig, _Counter, ray_sphere, resolve_march_dtype, trace
+from .field import QueryCounter, marching
+from .rays import ray_sphere
+from .tracer import MarchConfig, resolve_march_dtype, trace
+
+
+@dataclass
+class StepConfig:
+    """The differentiable step at each ray's stopping point: gradient, refinement, silhouette."""
+
+    gradient: str = "dist"  # "dist" (DIST's practical gradient) or "implicit" (exact)
+    dist_buffer: int = 5  # samples with smallest |f| re-queried by the dist gradient
+    dist_ratio: float = 1.5  # DIST's factor on the re-queried residuals
+    grad_guard: float = 1e-3  # least |grad f . v| in the implicit gradient (grazing rays)
+    refine: bool = True  # final Newton step along the ray at each hit (no extra queries)
+    refine_guard: float = 0.02  # least |grad f . v| in that step: bounds it at grazing rays
+    refine_max: float = 1e-3  # only hits with |f| below this are refined
+    interior_samples: int = 32  # samples along a background hit's ray for its deepest f (silhouette)
+
+
+# Bases in this order because dataclass fields follow the reverse MRO: the march fields come
+# first, the order to_dict and recorded settings list them in.
+@dataclass
+class TracerConfig(StepConfig, MarchConfig):
+    """Everything ``render`` reads: the march (MarchConfig) and the step (StepConfig), flat.
+
+    ``TracerConfig.preset(name, **overrides)`` takes the march schedules of
+    ``tracer.MarchConfig.preset`` (naive, parallel, dynamic, aggressive, dist, dist100, fast,
+    reference).
+    """
 
 
 @dataclass
@@ -81,7 +108,7 @@ def render(field, cams: Camera, cfg: TracerConfig | None = None, uv: torch.Tenso
     cfg = cfg or TracerConfig.preset("dist")
     if cfg.gradient not in ("dist", "implicit"):
         raise ValueError(f"gradient must be 'dist' or 'implicit', got {cfg.gradient!r}")
-    res = trace(field, cams, cfg, uv)
+    res = trace(field, cams, cfg, uv, buffer=cfg.dist_buffer if cfg.gradient == "dist" else 0)
     queries = res.queries
     H, W = cams.size
     shape = (cams.B, H, W) if uv is None else (cams.B, uv.shape[1])
@@ -144,7 +171,7 @@ def render(field, cams: Camera, cfg: TracerConfig | None = None, uv: torch.Tenso
     return out
 
 
-def _hit_step(field, oh, dh, th0, res, h, cfg: TracerConfig, want_grad: bool, normals: bool):
+def _hit_step(field, oh, dh, th0, res, h, cfg: StepConfig, want_grad: bool, normals: bool):
     """The differentiable step at the hits: distance [M], grad f [M, 3], f [M], queries."""
     f0, g = _surface_eval(field, oh, dh, th0, want_grad)
     queries = h.numel()
@@ -205,7 +232,7 @@ def _refine_grazing(field, o, d, t, f, gv, iters: int = 3, guard: float = 1e-4, 
     return t, n
 
 
-def _dist_depth(field, oh, dh, t0h, res, h, cfg: TracerConfig):
+def _dist_depth(field, oh, dh, t0h, res, h, cfg: StepConfig):
     """DIST's practical depth gradient over the buffer of smallest-|f| samples."""
     bt = res.buf_t[h].to(oh.dtype)  # [M, K]
     valid = torch.isfinite(res.buf_f[h])
@@ -227,7 +254,7 @@ def _deepest_sdf(field, o, d, t_hit, cfg: TracerConfig):
     # The march's field (bf16 where the preset marches in bf16) and chunked evaluation: the
     # samples only choose the argmin, and the value there is evaluated again below at full
     # precision, with its gradient.
-    F = _Counter(marching(field, resolve_march_dtype(cfg, o.device)), cfg.chunk)
+    F = QueryCounter(marching(field, resolve_march_dtype(cfg, o.device)), cfg.chunk)
     with torch.no_grad():
         xs = o.detach()[:, None] + ts[..., None] * d.detach()[:, None]
         fs = F(xs.reshape(-1, 3)).reshape(ts.shape)
@@ -235,7 +262,7 @@ def _deepest_sdf(field, o, d, t_hit, cfg: TracerConfig):
     return field(o + tj[:, None] * d).to(o.dtype), F.n + o.shape[0]
 
 
-def _miss_sdf(field, o, d, t_min, cfg: TracerConfig):
+def _miss_sdf(field, o, d, t_min, cfg: MarchConfig):
     """Differentiable silhouette value of rays that hit nothing; returns (values [M], queries)."""
     _, _, ok = ray_sphere(o.detach(), d.detach(), cfg.bound_radius, cfg.bound_center)
     x = o + t_min[:, None] * d

@@ -2,7 +2,7 @@
 
 The march runs under ``no_grad`` on a (possibly bf16) marching copy of the field and only
 finds where each ray stops; the renderer then restores gradients with one differentiable
-step (see ``render.py``). Per-ray logic, shared by all schedules:
+step (see ``renderer.py``). Per-ray logic, shared by all schedules:
 
 - start at the ray's entry into the bounding sphere (or at the camera when it is inside);
 - step by ``alpha * clamp(|f|, clamp)`` (``alpha > 1`` = aggressive marching). An aggressive
@@ -21,19 +21,22 @@ coarse-to-fine marches at image scales (e.g. 4, 2, 1) and splits each ray into i
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass
+from typing import Self
 
 import torch
 
-from .analytic import ray_sphere
-from .decoder import bf16_supported
-from .field import marching
+from .field import QueryCounter, marching
+from .precision import bf16_supported
+from .rays import ray_sphere
 
 ACTIVE, HIT, MISS = 0, 1, 2
 
 
 @dataclass
-class TracerConfig:
+class MarchConfig:
+    """What the no-grad march reads; ``renderer.TracerConfig`` adds the differentiable step."""
+
     max_steps: int = 50  # field evaluations per ray in the march, over all scales
     threshold: float = 5e-5  # convergence |f| < threshold
     bound_radius: float = 1.0  # bounding sphere (canonical unit sphere by default)
@@ -48,43 +51,37 @@ class TracerConfig:
     march_dtype: str = "float32"  # "float32", "bfloat16" or "auto" (bf16 where fast)
     coarse_threshold: float = 1e-3  # a bf16 march hands rays to float32 this close to a surface
     finish_steps: int = 25  # float32 steps after a bf16 march
-    gradient: str = "dist"  # "dist" (DIST's practical gradient) or "implicit" (exact)
-    dist_buffer: int = 5  # samples with smallest |f| re-queried by the dist gradient
-    dist_ratio: float = 1.5  # DIST's factor on the re-queried residuals
-    grad_guard: float = 1e-3  # least |grad f . v| in the implicit gradient (grazing rays)
-    refine: bool = True  # final Newton step along the ray at each hit (no extra queries)
-    refine_guard: float = 0.02  # least |grad f . v| in that step: bounds it at grazing rays
-    refine_max: float = 1e-3  # only hits with |f| below this are refined
-    interior_samples: int = 32  # samples along a background hit's ray for its deepest f (silhouette)
     chunk: int = 1 << 16  # points per field call in the march
 
     @classmethod
-    def preset(cls, name: str, **overrides) -> "TracerConfig":
+    def preset(cls, name: str, **overrides) -> Self:
+        """The schedule ``name`` with ``overrides``; the presets set march fields only, so a
+        subclass's own fields (TracerConfig's step settings) keep their defaults."""
         if name not in _PRESETS:
             raise ValueError(f"unknown tracer preset {name!r}; known: {', '.join(_PRESETS)}")
-        return replace(_PRESETS[name], **overrides)
+        return cls(**{**asdict(_PRESETS[name]), **overrides})
 
     def to_dict(self) -> dict:
         return asdict(self)
 
 
 _PAPER = dict(threshold=5e-5, bound_radius=1.0, clamp=0.1, max_steps=50)
-_PRESETS: dict[str, TracerConfig] = {
-    "naive": TracerConfig(naive=True, dynamic=False, **_PAPER),
-    "parallel": TracerConfig(dynamic=False, **_PAPER),
-    "dynamic": TracerConfig(dynamic=True, **_PAPER),
-    "aggressive": TracerConfig(dynamic=True, aggressive=1.5, **_PAPER),
-    "dist": TracerConfig(dynamic=True, aggressive=1.5, c2f_scales=(4, 2, 1), c2f_steps=(3, 3), **_PAPER),
-    "dist100": TracerConfig(dynamic=True, aggressive=1.5, c2f_scales=(4, 2, 1), c2f_steps=(3, 3), **{**_PAPER, "max_steps": 100}),
+_PRESETS: dict[str, MarchConfig] = {
+    "naive": MarchConfig(naive=True, dynamic=False, **_PAPER),
+    "parallel": MarchConfig(dynamic=False, **_PAPER),
+    "dynamic": MarchConfig(dynamic=True, **_PAPER),
+    "aggressive": MarchConfig(dynamic=True, aggressive=1.5, **_PAPER),
+    "dist": MarchConfig(dynamic=True, aggressive=1.5, c2f_scales=(4, 2, 1), c2f_steps=(3, 3), **_PAPER),
+    "dist100": MarchConfig(dynamic=True, aggressive=1.5, c2f_scales=(4, 2, 1), c2f_steps=(3, 3), **{**_PAPER, "max_steps": 100}),
     # Ours: coarse-to-fine from 16x (most rays' far steps are shared by 256 pixels), bf16
     # march where the CPU has it, float32 finish; chosen on the fitted chair decoder at 128 and
     # 256 px against (8, 4, 2, 1) and (32, ..., 1) schedules (README, "fast preset").
-    "fast": TracerConfig(
+    "fast": MarchConfig(
         dynamic=True, aggressive=1.5, c2f_scales=(16, 8, 4, 2, 1), c2f_steps=(4, 3, 3, 2),
         march_dtype="auto", **_PAPER,
     ),
     # Converged reference for accuracy measurements: plain steps, tight threshold.
-    "reference": TracerConfig(dynamic=True, aggressive=1.0, max_steps=1000, threshold=1e-6, bound_radius=1.0, clamp=0.1),
+    "reference": MarchConfig(dynamic=True, aggressive=1.0, max_steps=1000, threshold=1e-6, bound_radius=1.0, clamp=0.1),
 }
 
 
@@ -102,20 +99,7 @@ class TraceResult:
     steps: int
 
 
-class _Counter:
-    """Counts every point handed to the field (stats.queries is exact by construction)."""
-
-    def __init__(self, field, chunk: int):
-        self.field, self.chunk, self.n = field, chunk, 0
-
-    def __call__(self, x: torch.Tensor) -> torch.Tensor:
-        self.n += x.shape[0]
-        if x.shape[0] <= self.chunk:
-            return self.field(x).to(x.dtype)
-        return torch.cat([self.field(c).to(x.dtype) for c in x.split(self.chunk)])
-
-
-def resolve_march_dtype(cfg: TracerConfig, device: torch.device) -> torch.dtype:
+def resolve_march_dtype(cfg: MarchConfig, device: torch.device) -> torch.dtype:
     if cfg.march_dtype == "float32":
         return torch.float32
     if cfg.march_dtype == "bfloat16":
@@ -172,7 +156,7 @@ class _Rays:
         return new
 
 
-def _step(S: _Rays, idx: torch.Tensor, f: torch.Tensor, cfg: TracerConfig, threshold: float) -> None:
+def _step(S: _Rays, idx: torch.Tensor, f: torch.Tensor, cfg: MarchConfig, threshold: float) -> None:
     """Advance rays ``idx`` of S given f at their current points (in place)."""
     t = S.t[idx]
     s0 = S.s0[idx]
@@ -280,7 +264,7 @@ def _step(S: _Rays, idx: torch.Tensor, f: torch.Tensor, cfg: TracerConfig, thres
     S.side[idx], S.safe[idx] = side, safe
 
 
-def _march(S: _Rays, F: _Counter, cfg: TracerConfig, steps: int, threshold: float, dynamic: bool) -> int:
+def _march(S: _Rays, F: QueryCounter, cfg: MarchConfig, steps: int, threshold: float, dynamic: bool) -> int:
     """Run ``steps`` evaluations over the rays of S; returns the steps taken."""
     # Rays that never entered the bounding sphere are not marched by any schedule.
     live = (S.status != MISS).nonzero()[:, 0]
@@ -326,26 +310,27 @@ def _block_centres(ij: torch.Tensor, scale: int, H: int, W: int) -> torch.Tensor
     return torch.stack([(j0 + j1) / 2.0, (i0 + i1) / 2.0], -1)
 
 
-def trace(field, cams, cfg: TracerConfig, uv: torch.Tensor | None = None) -> TraceResult:
+def trace(field, cams, cfg: MarchConfig, uv: torch.Tensor | None = None, buffer: int = 0) -> TraceResult:
     """March the rays of ``cams`` (every pixel, or pixel coordinates ``uv`` [B, N, 2]) without grad.
 
+    buffer: how many samples with the smallest |f| each ray keeps (``buf_t`` / ``buf_f``,
+    the samples DIST's gradient re-queries); 0 keeps none.
     Returns a TraceResult over the B*N rays, row-major pixels view by view.
     """
     cams.validate()
     mdtype = resolve_march_dtype(cfg, cams.R.device)
     with torch.no_grad():
-        F = _Counter(marching(field, mdtype), cfg.chunk)
-        K = cfg.dist_buffer if cfg.gradient == "dist" else 0
+        F = QueryCounter(marching(field, mdtype), cfg.chunk)
         if uv is None and len(cfg.c2f_scales) > 1 and not cfg.naive:
-            S, steps = _trace_c2f(F, cams, cfg, K, mdtype)
+            S, steps = _trace_c2f(F, cams, cfg, buffer, mdtype)
         else:
             if uv is None:
                 uv = cams.pixel_grid().reshape(1, -1, 2).expand(cams.B, -1, -1)
             o, d, _ = (a.detach() for a in cams.rays(uv))
             o, d = o.reshape(-1, 3), d.reshape(-1, 3)
             if cfg.naive:
-                return _trace_naive(F, o, d, cfg, K)
-            S = _root_rays(o, d, cfg, K)
+                return _trace_naive(F, o, d, cfg, buffer)
+            S = _root_rays(o, d, cfg, buffer)
             steps = _march(S, F, cfg, cfg.max_steps, _march_threshold(cfg, mdtype), cfg.dynamic)
         if mdtype != torch.float32:
             steps += _polish(S, field, F, cfg)
@@ -353,13 +338,13 @@ def trace(field, cams, cfg: TracerConfig, uv: torch.Tensor | None = None) -> Tra
         return TraceResult(S.t, S.status == HIT, S.t_min, S.abs_min, S.buf_t, S.buf_f, F.n, steps)
 
 
-def _march_threshold(cfg: TracerConfig, mdtype) -> float:
+def _march_threshold(cfg: MarchConfig, mdtype) -> float:
     # A bf16 field is only accurate to ~1e-4, so it marches to a looser threshold and
     # float32 steps finish the job (``_polish``).
     return cfg.threshold if mdtype == torch.float32 else max(cfg.threshold, cfg.coarse_threshold)
 
 
-def _polish(S: _Rays, field, F: _Counter, cfg: TracerConfig) -> int:
+def _polish(S: _Rays, field, F: QueryCounter, cfg: MarchConfig) -> int:
     """Finish a low-precision march in float32.
 
     The bf16 march only brings rays to within ``coarse_threshold`` of a surface; the float32
@@ -375,7 +360,7 @@ def _polish(S: _Rays, field, F: _Counter, cfg: TracerConfig) -> int:
     sub = S.take(idx)
     sub.status[:] = ACTIVE
     sub.lat = None
-    F32 = _Counter(marching(field, torch.float32), cfg.chunk)
+    F32 = QueryCounter(marching(field, torch.float32), cfg.chunk)
     steps = _march(sub, F32, cfg, cfg.finish_steps, cfg.threshold, True)
     F.n += F32.n
     for k in _Rays.FIELDS:
@@ -385,7 +370,7 @@ def _polish(S: _Rays, field, F: _Counter, cfg: TracerConfig) -> int:
     return steps
 
 
-def _root_rays(o, d, cfg: TracerConfig, K: int) -> _Rays:
+def _root_rays(o, d, cfg: MarchConfig, K: int) -> _Rays:
     t_near, t_far, ok = ray_sphere(o, d, cfg.bound_radius, cfg.bound_center)
     inside = ok & (t_near < 0)
     t_start = torch.where(ok, t_near.clamp_min(0), torch.zeros_like(t_near))
@@ -395,7 +380,7 @@ def _root_rays(o, d, cfg: TracerConfig, K: int) -> _Rays:
     return S
 
 
-def _trace_c2f(F: _Counter, cams, cfg: TracerConfig, K: int, mdtype):
+def _trace_c2f(F: QueryCounter, cams, cfg: MarchConfig, K: int, mdtype):
     """Coarse-to-fine: march blocks of ``scale`` pixels, then split each ray into its children."""
     H, W = cams.size
     scales = list(cfg.c2f_scales)
@@ -466,7 +451,7 @@ def _trace_c2f(F: _Counter, cams, cfg: TracerConfig, K: int, mdtype):
     return S.take(inv), steps
 
 
-def _trace_naive(F: _Counter, o, d, cfg: TracerConfig, K: int) -> TraceResult:
+def _trace_naive(F: QueryCounter, o, d, cfg: MarchConfig, K: int) -> TraceResult:
     """Scalar per-ray sphere tracing: the same rules as ``_step``, written plainly.
 
     It is the reference the batched schedules are tested against, and the table's first row.

@@ -9,8 +9,8 @@ from scipy.spatial.transform import Rotation
 
 import dist_core as dc
 from dist_core import analytic as A
-from pipeline.align import _normalisation, up_direction
-from pipeline.optimize import outline_band, pixel_uv
+from pipeline.stages.align import _normalisation, up_direction
+from pipeline.stages.optimize import outline_band, pixel_uv
 
 Q = Rotation.from_rotvec([1.2, -2.0, 0.7]).as_matrix()  # an arbitrary world frame (139 degrees)
 

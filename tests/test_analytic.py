@@ -22,9 +22,9 @@ from dist_core.analytic import (
     Transformed,
     Union,
     chair,
-    ray_sphere,
 )
 from dist_core.field import Field
+from dist_core.rays import ray_sphere
 
 D = torch.float64
 DT = 1e-3  # brute-force sampling step along rays

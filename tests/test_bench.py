@@ -1,7 +1,7 @@
 """dist-bench renderer and silhouette end to end on a tiny prior: the contract columns and rows, and sane values."""
 import csv
 
-from pipeline import bench
+from pipeline.experiments import bench
 from test_renderer import _fitted_small_decoder
 
 

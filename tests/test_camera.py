@@ -5,6 +5,7 @@ equations written out by hand, finite differences of converged ("reference") ren
 """
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -180,6 +181,60 @@ def test_from_fov_focal_length():
     cam = dc.Camera.from_fov([0.0, 0.0, 2.0], [0, 0, 0], [0, 1, 0], 90.0, (32, 40))
     # 90 degrees horizontal: the image's right edge (u = W) is at 45 degrees.
     torch.testing.assert_close(cam.K[0], torch.tensor([20.0, 20.0, 20.0, 16.0]), atol=1e-5, rtol=0)
+
+
+# ---- rotation_y_to and the unit-sphere views ------------------------------------------------------
+
+@pytest.mark.parametrize("u", [*np.random.default_rng(0).normal(size=(6, 3)), [0.0, 1.0, 0.0], [0.0, -1.0, 0.0],
+                               [1e-14, -1.0, 0.0]])
+def test_rotation_y_to_is_a_rotation_taking_y_to_u(u):
+    u = np.asarray(u, dtype=float) / np.linalg.norm(u)
+    R = dc.rotation_y_to(u)
+    assert R.shape == (3, 3)
+    np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-12)
+    assert abs(np.linalg.det(R) - 1) < 1e-12
+    np.testing.assert_allclose(R @ np.array([0.0, 1.0, 0.0]), u, atol=1e-12)
+
+
+def test_unit_sphere_views_centres_and_aim():
+    cams = dc.Camera.unit_sphere_views(48, azimuths_deg=(0.0, 35.0, 95.0, 215.0), elevation_deg=20.0, distance=2.2)
+    assert cams.B == 4 and cams.size == (48, 48)
+    torch.testing.assert_close(cams.centers.norm(dim=-1), torch.full((4,), 2.2), atol=1e-5, rtol=0)
+    el = math.radians(20.0)
+    torch.testing.assert_close(cams.centers[0], torch.tensor([0.0, 2.2 * math.sin(el), 2.2 * math.cos(el)]), atol=1e-5, rtol=0)
+    uv, z = cams.project(torch.zeros(4, 1, 3))
+    torch.testing.assert_close(uv, torch.full((4, 1, 2), 24.0), atol=1e-4, rtol=0)
+    # y up: the world's +y projects above the origin, on the image's centre column.
+    uv_up, _ = cams.project(torch.tensor([0.0, 0.5, 0.0]).expand(4, 1, 3))
+    assert (uv_up[..., 1] < 24.0).all()
+    torch.testing.assert_close(uv_up[..., 0], uv[..., 0], atol=1e-4, rtol=0)
+
+
+@pytest.mark.parametrize("distance", [1.5, 2.2, 4.0])
+def test_unit_sphere_views_fit_the_unit_sphere_in_the_frame(distance):
+    size = 40
+    cams = dc.Camera.unit_sphere_views(size, azimuths_deg=(35.0, 155.0), elevation_deg=-10.0, distance=distance)
+    # The silhouette is the circle of tangent points p (|p| = 1, p . c = 1 for the centre c):
+    # it must project inside the frame and reach its edges.
+    c = cams.centers.double()  # [B, 3]
+    n = c / c.norm(dim=-1, keepdim=True)
+    a = torch.linalg.cross(n, torch.tensor([[0.0, 1.0, 0.0]], dtype=D).expand_as(n), dim=-1)
+    a = a / a.norm(dim=-1, keepdim=True)
+    b = torch.linalg.cross(n, a, dim=-1)
+    phi = torch.linspace(0, 2 * math.pi, 721, dtype=D)[None, :, None]
+    rho = math.sqrt(1 - 1 / distance**2)
+    p = n[:, None] / distance + rho * (torch.cos(phi) * a[:, None] + torch.sin(phi) * b[:, None])
+    torch.testing.assert_close(p.norm(dim=-1), torch.ones(2, 721, dtype=D), atol=1e-12, rtol=0)
+    uv, z = cams.to(dtype=D).project(p)
+    assert (z > 0).all()
+    assert uv.min() > -1e-3 and uv.max() < size + 1e-3
+    torch.testing.assert_close(uv.amin((1, 2)), torch.zeros(2, dtype=D), atol=1e-3, rtol=0)
+    torch.testing.assert_close(uv.amax((1, 2)), torch.full((2,), float(size), dtype=D), atol=1e-3, rtol=0)
+    # Rendered: the middle row and column are hit edge to edge, the corners miss.
+    out = dc.render(A.Sphere(radius=1.0), cams, dc.TracerConfig.preset("reference", bound_radius=1.05))
+    m = size // 2
+    assert out.hit[:, m, [0, -1]].all() and out.hit[:, [0, -1], m].all()
+    assert not out.hit[:, [0, 0, -1, -1], [0, -1, 0, -1]].any()
 
 
 # ---- rays, pixel grid, projection ---------------------------------------------------------------

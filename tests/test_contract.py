@@ -1,10 +1,11 @@
-"""The dist_core calls DESIGN.md lists as a contract, exactly as written there."""
+"""The public dist_core surface: the names and calls the pipeline is written against."""
+import numpy as np
 import torch
 
 import dist_core as dc
 
 
-def test_design_md_public_surface(tmp_path):
+def test_public_surface(tmp_path):
     field = dc.analytic.Sphere(radius=0.5)
     for name in ("Box", "Torus", "Plate", "Union"):
         assert issubclass(getattr(dc.analytic, name), dc.Field)
@@ -31,3 +32,16 @@ def test_design_md_public_surface(tmp_path):
     assert dc.chamfer(verts, verts) == 0.0
     c = dc.chamfer(torch.zeros(1, 3), torch.tensor([[0.01, 0.0, 0.0]]))
     assert isinstance(c, float) and abs(c - 2e-4) < 1e-9  # float32 input
+
+
+def test_every_exported_name_resolves():
+    for name in dc.__all__:
+        assert getattr(dc, name) is not None, name
+    assert issubclass(dc.TracerConfig, dc.MarchConfig) and issubclass(dc.TracerConfig, dc.StepConfig)
+    assert isinstance(dc.bf16_supported("cpu"), bool)
+    counter = dc.QueryCounter(dc.analytic.Sphere(radius=0.5), chunk=4)
+    assert counter(torch.zeros(10, 3)).shape == (10,) and counter.n == 10
+    t_near, _, hit = dc.ray_sphere(torch.tensor([[0.0, 0.0, 2.0]]), torch.tensor([[0.0, 0.0, -1.0]]), 1.0)
+    assert hit.tolist() == [True] and t_near.tolist() == [1.0]
+    assert dc.rotation_y_to(np.array([0.0, 0.0, 1.0])).shape == (3, 3)
+    assert dc.Camera.unit_sphere_views(16, (35.0, 95.0)).B == 2

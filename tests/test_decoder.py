@@ -19,9 +19,9 @@ from dist_core.decoder import (
     DecoderField,
     DecoderSpec,
     MarchingDecoderField,
-    bf16_supported,
 )
 from dist_core.field import Field
+from dist_core.precision import bf16_supported
 
 
 class OfficialDecoder(nn.Module):

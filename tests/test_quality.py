@@ -1,7 +1,7 @@
 """The quality table's arithmetic: medians, ratios, and a mode that did not run."""
 import pytest
 
-from pipeline.quality import shape_counts, table
+from pipeline.experiments.quality import shape_counts, table
 
 
 def _run(cat, mode, chamfer, seconds, used=40):

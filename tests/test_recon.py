@@ -158,7 +158,7 @@ def test_colmap_registering_too_few_frames_is_a_clear_error(tmp_path):
 
 
 def test_start_candidates_take_one_code_per_cluster():
-    from pipeline.optimize import start_candidates
+    from pipeline.stages.optimize import start_candidates
     gen = torch.Generator().manual_seed(0)
     centres = torch.eye(8)[:4] * 5  # four clusters far apart
     codes = (centres.repeat_interleave(10, 0) + 0.1 * torch.randn(40, 8, generator=gen))[torch.randperm(40, generator=gen)]
@@ -176,7 +176,7 @@ def test_start_candidates_take_one_code_per_cluster():
 def test_code_warmup_ramps_only_the_code_rate():
     from omegaconf import OmegaConf
     from dist_core.camera import Sim3
-    from pipeline.optimize import _optimizer, _set_lr
+    from pipeline.stages.optimize import _optimizer, _set_lr
     code = torch.zeros(3, requires_grad=True)
     sim = Sim3.identity()
     for p in sim.parameters():
@@ -248,13 +248,11 @@ def test_killed_optimize_resumes_to_the_same_result(scene, tmp_path):
 def test_colmap_poses_repeat_exactly_for_the_same_frames(tmp_path):
     """Seeded, single-threaded COLMAP: two runs on the demo's frames give the same cameras
     (with COLMAP's threads they differed by up to 0.2 units on this scene)."""
-    from hydra import compose, initialize_config_dir
-
-    from pipeline import CONFIG_DIR, poses
+    from pipeline.config import compose
+    from pipeline.stages import poses
 
     demo = Path(__file__).parents[1] / "examples" / "demo" / "images"
-    with initialize_config_dir(str(CONFIG_DIR), version_base=None):
-        cfg = compose("recon", overrides=[f"input={demo.parent}", f"workdir={tmp_path}"])
+    cfg = compose("recon", overrides=[f"input={demo.parent}", f"workdir={tmp_path}"])
     frames = sorted(demo.glob("*.png"))[::2]  # 12 of the 24 frames keep the test short
     size = cv2.imread(str(frames[0])).shape[1::-1]
     centres = []

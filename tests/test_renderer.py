@@ -1,4 +1,5 @@
 """Tracer and renderer against closed-form intersections, a naive reference and finite differences."""
+import dataclasses
 import math
 
 import pytest
@@ -70,7 +71,7 @@ def test_query_count_is_exact(preset):
 def test_parallel_counts_every_ray_every_step_and_schedules_save_queries():
     field = A.chair()
     cams = front_camera((48, 64))
-    _, _, inside = dc.tracer.ray_sphere(*[a.reshape(-1, 3) for a in cams.rays()[:2]], 1.0)
+    _, _, inside = dc.rays.ray_sphere(*[a.reshape(-1, 3) for a in cams.rays()[:2]], 1.0)
     q = {}
     with torch.no_grad():
         for p in ["parallel", "dynamic", "aggressive", "dist"]:
@@ -84,6 +85,35 @@ def test_unknown_preset_and_gradient_are_errors():
         dc.TracerConfig.preset("nope")
     with pytest.raises(ValueError, match="gradient"):
         dc.render(A.Sphere(), front_camera((8, 8)), dc.TracerConfig.preset("dist", gradient="magic"))
+
+
+@pytest.mark.parametrize("preset", ["naive", "parallel", "dynamic", "aggressive", "dist", "dist100", "fast", "reference"])
+def test_tracer_config_is_the_march_preset_plus_step_defaults(preset):
+    cfg = dc.TracerConfig.preset(preset, gradient="implicit", max_steps=77)
+    assert isinstance(cfg, dc.MarchConfig) and isinstance(cfg, dc.StepConfig)
+    march = dc.MarchConfig.preset(preset, max_steps=77)
+    assert type(march) is dc.MarchConfig
+    want = {**march.to_dict(), **dataclasses.asdict(dc.StepConfig(gradient="implicit"))}
+    assert cfg.to_dict() == want and list(cfg.to_dict())[: len(march.to_dict())] == list(march.to_dict())
+    moved = dataclasses.replace(cfg, dist_ratio=2.0, threshold=1e-3)
+    assert type(moved) is dc.TracerConfig and (moved.dist_ratio, moved.threshold, moved.gradient) == (2.0, 1e-3, "implicit")
+    with pytest.raises(TypeError):
+        dc.MarchConfig.preset(preset, gradient="dist")  # a step setting is not the march's
+
+
+def test_trace_takes_march_settings_and_keeps_the_requested_buffer():
+    field, cams = A.chair(), front_camera((24, 32))
+    cfg = dc.TracerConfig.preset("dist")
+    res = dc.trace(field, cams, dc.MarchConfig.preset("dist"), buffer=cfg.dist_buffer)
+    out = dc.render(field, cams, cfg, silhouette=False, normals=False)
+    assert res.buf_t.shape == (24 * 32, cfg.dist_buffer) and res.queries == out.stats.march_queries
+    assert torch.equal(res.hit, out.hit.reshape(-1))
+    assert dc.trace(field, cams, cfg).buf_t is None
+    sim = dc.SimilarityField(field, dc.Sim3(torch.tensor([0.5]), torch.zeros(3), torch.tensor([0.1, 0.0, 0.0])))
+    for base in (dc.MarchConfig.preset("dist"), cfg):
+        bounded = sim.bounded(base)
+        assert type(bounded) is type(base) and bounded.bound_center == pytest.approx((0.1, 0.0, 0.0))
+        assert bounded.bound_radius == pytest.approx(math.exp(0.5))
 
 
 # ---- gradients --------------------------------------------------------------------------------
@@ -210,7 +240,7 @@ def test_background_hits_report_the_deepest_sdf_along_the_ray():
     torch.testing.assert_close(out.min_sdf[~h].detach(), plain.min_sdf[~h])
 
 
-@pytest.mark.skipif(not dc.decoder.bf16_supported(), reason="no fast bf16 on this CPU")
+@pytest.mark.skipif(not dc.precision.bf16_supported(), reason="no fast bf16 on this CPU")
 def test_deepest_sdf_sampled_in_bf16_matches_float32_and_keeps_its_gradient():
     """The interior samples run in the march's dtype (bf16 with ``fast``) only to pick the
     argmin; the value there is evaluated again in float32, so it matches a float32 sampling
@@ -296,7 +326,7 @@ def test_hard_case_02_rays_missing_bounding_sphere_and_object():
     cams = _cam_at(2.5, size=(24, 32), f=12.0)  # wide view: corners miss the bounding sphere
     out = check_finite(sphere, cams, dc.TracerConfig.preset("dist"), [sphere.radius], mask=torch.ones(1, 24, 32, dtype=torch.bool))
     o, d, _ = cams.rays()
-    _, _, in_bound = dc.tracer.ray_sphere(o.reshape(-1, 3), d.reshape(-1, 3), 1.0)
+    _, _, in_bound = dc.rays.ray_sphere(o.reshape(-1, 3), d.reshape(-1, 3), 1.0)
     in_bound = in_bound.reshape(1, 24, 32)
     assert (~in_bound).any() and (in_bound & ~out.hit).any()
     assert not out.hit[~in_bound].any()
@@ -394,7 +424,7 @@ def test_hard_case_08_empty_and_full_shapes():
     full = A.Constant(-1.0)
     out = check_finite(full, cams, cfg, [full.value], mask=torch.zeros(1, 24, 32, dtype=torch.bool))
     o, d, dz = cams.rays()
-    t0, _, in_bound = dc.tracer.ray_sphere(o.reshape(-1, 3), d.reshape(-1, 3), 1.0)
+    t0, _, in_bound = dc.rays.ray_sphere(o.reshape(-1, 3), d.reshape(-1, 3), 1.0)
     assert torch.equal(out.hit.reshape(-1), in_bound)
     torch.testing.assert_close(out.dist.reshape(-1)[in_bound], t0[in_bound], atol=1e-5, rtol=0)
     full.value.grad = None

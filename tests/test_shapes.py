@@ -14,12 +14,12 @@ from scipy.spatial import cKDTree
 
 import dist_core as dc
 
-from pipeline import sdf_samples
-from pipeline.sdf_samples import SamplingConfig
-from pipeline.shapes import CATEGORIES, VARIANTS, list_meshes, load_shape, make
-from pipeline.shapes.meshes import load_mesh, part_labels
-from pipeline.shapes.primitives import BUFFER, Cone, Cylinder, RoundCone, rotation
-from pipeline.shapes.winding import inside, parity_odd, winding_numbers
+from pipeline.priors import samples as sdf_samples, signs
+from pipeline.priors.samples import SamplingConfig
+from pipeline.priors.shapes import CATEGORIES, VARIANTS, list_meshes, load_shape, make
+from pipeline.priors.shapes.meshes import load_mesh, part_labels
+from pipeline.priors.shapes.primitives import BUFFER, Cone, Cylinder, RoundCone, rotation
+from pipeline.priors.shapes.winding import inside, parity_odd, winding_numbers
 
 ROOT = Path(__file__).resolve().parents[1]
 REAL = ROOT.parent / "shared" / "data" / "shapes"
@@ -139,7 +139,7 @@ def test_winding_sign_on_closed_and_holed_mesh(chair_mesh):
     # Open3D's ray-parity sign is exact on a closed mesh.
     ref = scene.compute_signed_distance(o3c.Tensor(p.astype(np.float32))).numpy() < 0
     assert (exact == ref).mean() >= 0.999
-    assert sdf_samples.holed_agreement(v, f, drop=0.1, n=4000) >= 0.99
+    assert signs.holed_agreement(v, f, drop=0.1, n=4000) >= 0.99
 
 
 def test_winding_numbers_match_brute_force(chair_mesh):
@@ -199,7 +199,7 @@ def test_parity_vote_matches_the_exact_sign_of_a_closed_mesh(chair_mesh):
 @pytest.mark.skipif(not REAL.is_dir(), reason="../shared/data not here")
 def test_real_mesh_signs_agree_with_visibility():
     s = load_shape(REAL / "chairs" / "ChairNoArms2.obj", "chair", -90)
-    r = sdf_samples.visibility_agreement(s, n=3000)
+    r = signs.visibility_agreement(s, n=3000)
     assert r["agree"] >= 0.99
     # Rotated so the backrest is at -z, as in the procedural chairs.
     back = s.verts[s.verts[:, 1] > 0.4]
@@ -211,12 +211,12 @@ def test_the_worst_real_mesh_disagrees_only_where_the_vote_sees_through_an_openi
     # ChairArms6's seat is a shell open underneath: inside by winding number, while some of
     # the vote's rays leave through the opening. (README: the sign table.)
     shape = load_shape(REAL / "chairs" / "ChairArms6.obj", "chair")
-    near = sdf_samples.near_signs(shape, n=3000)
-    r = sdf_samples.visibility_agreement(shape, n=3000, near=near)
+    near = signs.near_signs(shape, n=3000)
+    r = signs.visibility_agreement(shape, n=3000, near=near)
     assert r["agree"] < 0.95 and r["agree_decisive"] > 0.99
     assert r["win_inside_vote_outside"] >= 0.95 * (1 - r["agree"])
     # The parity vote counts crossings, not escapes: the opening's rays are a minority.
-    assert sdf_samples.parity_agreement(shape, n=3000, near=near)["agree"] >= 0.98
+    assert signs.parity_agreement(shape, n=3000, near=near)["agree"] >= 0.98
 
 
 # -- sample files -----------------------------------------------------------------------------

@@ -19,7 +19,8 @@ import dist_core as dc
 from pipeline.sim import effects
 from pipeline.sim.config import SimConfigError, compose, sim_config
 from pipeline.sim.effects.depth_sparsity import keep_count
-from pipeline.sim.io import read_cameras, read_depth
+from pipeline import formats
+from pipeline.formats import read_depth
 from pipeline.sim.runner import run
 from pipeline.sim.shapes import canonical, shape_mesh
 from pipeline.sim.trajectories import trajectory_config
@@ -30,6 +31,12 @@ PRESETS = sorted(p.stem for p in (ROOT / "configs" / "scene").glob("*.yaml"))
 
 SMALL = ["scene=handheld", "scene.cameras=given", "scene.trajectory.frames=3",
          "scene.intrinsics.width=80", "scene.intrinsics.height=60", "scene.intrinsics.fx=70"]
+
+
+def read_cameras(path):
+    """(Camera in float64 or None without poses, frame names, shared K as a list)."""
+    cf = formats.read_cameras(path)
+    return (cf.camera() if cf.posed else None), cf.names, cf.K.tolist()
 
 
 @pytest.fixture(scope="module")
@@ -343,7 +350,7 @@ def colmap_model(video_dir: Path, work: Path):
     images = video_dir / "images"
     work.mkdir(parents=True, exist_ok=True)
     db = work / "database.db"
-    # A known focal length: with it unknown, pycolmap 4.2.1 crashes here (REFERENCE.md).
+    # A known focal length: with it unknown, pycolmap 4.2.1 crashed here (in poselib).
     reader = pycolmap.ImageReaderOptions(camera_model="PINHOLE", camera_params=",".join(map(str, K)))
     pycolmap.extract_features(db, images, camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader)
     pycolmap.match_exhaustive(db)

@@ -14,8 +14,10 @@ import torch
 from omegaconf import OmegaConf
 
 import dist_core as dc
-from pipeline import prior_eval, sdf_samples
-from pipeline.train import CONFIG_DIR, EvalConfig, compose, train
+from pipeline import CONFIG_DIR
+from pipeline.priors import evaluate as prior_eval, samples as sdf_samples
+from pipeline.priors.config import EvalConfig, compose
+from pipeline.priors.train import train
 
 TINY = [
     "prior=car", "prior.source.meshes=[]", "prior.source.train_seeds=[0,4]",
@@ -163,7 +165,7 @@ def test_shipped_prior_loads_and_its_report_matches_it(name):
     """Each committed prior: DeepSDF layout loads, <= 4 MB shipped, trained with its committed
     config, and its report was made from these weights (same decoder, >= 20 held-out shapes)."""
     import dist_core as dc
-    from pipeline.prior import prior_path
+    from pipeline.priors.load import prior_path
 
     root = prior_path(name)
     dec = dc.Decoder.load(root)
@@ -187,7 +189,8 @@ def test_mesh_repeat_draws_a_folder_more_often(tmp_path):
     meshes are never drawn; repeat < 1 is an error."""
     import trimesh
 
-    from pipeline.train import SourceConfig, MeshFolderConfig, resolve_sources
+    from pipeline.priors.config import MeshFolderConfig, SourceConfig
+    from pipeline.priors.shapes.sources import resolve_sources
 
     meshes = tmp_path / "meshes"
     meshes.mkdir()

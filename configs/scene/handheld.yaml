@@ -1,6 +1,6 @@
 # A handheld video: a textured object standing on a textured table top, a static photo
 # panorama behind. Poses unknown (the pipeline runs COLMAP), intrinsics given (COLMAP on
-# these CPUs needs a known focal length; REFERENCE.md's pycolmap pitfall).
+# these CPUs needs a known focal length: pycolmap 4.2.1 crashed in poselib without one).
 name: handheld
 seed: 0
 cameras: intrinsics

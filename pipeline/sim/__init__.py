@@ -5,7 +5,7 @@ ordered list of effects. The runner ray casts the object mesh once per view (Ope
 then calls only the effects the scene lists (``pipeline.sim.effects.REGISTRY``); a scene
 that does not list an effect computes none of it and writes none of its files.
 
-Output (DESIGN.md's VIDEO_DIR, read by ``dist-recon``)::
+Output (the VIDEO_DIR layout of docs/conventions.md, read by ``dist-recon``)::
 
     images/000000.png ...   colour frames (only with an image effect; ``video`` writes
                             video.mp4 instead)

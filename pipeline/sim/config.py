@@ -14,7 +14,6 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from .. import CONFIG_DIR
 from .effects import EffectParams
 from .errors import SimConfigError
 
@@ -114,7 +113,6 @@ def sim_config(cfg: DictConfig | dict) -> SimConfig:
 
 def compose(overrides: list[str] = ()) -> DictConfig:
     """The config ``dist-sim`` would run with these overrides (for tests and scripts)."""
-    from hydra import compose as hydra_compose, initialize_config_dir
+    from ..config import compose as compose_app
 
-    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base=None):
-        return hydra_compose(config_name="sim", overrides=list(overrides))
+    return compose_app("sim", list(overrides))

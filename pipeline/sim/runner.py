@@ -14,7 +14,8 @@ from omegaconf import OmegaConf
 from . import trajectories
 from .config import SimConfig, sim_config
 from .effects import REGISTRY, effect_rng, plan
-from .io import cameras_json, clear_outputs, write_frames, write_gt, write_json
+from ..formats import write_cameras, write_json
+from .io import clear_outputs, write_frames, write_gt
 from .raycast import RayCaster, place
 from .shapes import shape_mesh
 from .state import Frame, Sequence
@@ -91,7 +92,7 @@ def _write(seq: Sequence) -> dict:
     mode = seq.scene.cameras
     if mode != "hidden":
         cams = seq.written_cameras if mode == "given" else seq.cameras
-        write_json(seq.out / "cameras.json", cameras_json(cams, names if mode == "given" else None))
+        write_cameras(seq.out / "cameras.json", cams, names if mode == "given" else None)
     write_gt(seq.out, seq.mesh, seq.cameras, names)
     if seq.video is not None:
         counts["video"] = seq.video.name

@@ -1,4 +1,4 @@
-"""Shapes for the simulator, always returned in the canonical (prior) frame of DESIGN.md.
+"""Shapes for the simulator, always returned in the canonical (prior) frame (docs/conventions.md).
 
 Sources, in order of precedence: a mesh file (``shape.mesh``), a fixed analytic shape
 (``shape.analytic``, e.g. the armchair of the shipped demo), or a procedural category and
@@ -17,7 +17,7 @@ import numpy as np
 import dist_core as dc
 from dist_core import analytic
 
-from ..shapes import procedural
+from ..priors.shapes import procedural
 from .config import ShapeConfig
 from .errors import SimConfigError
 

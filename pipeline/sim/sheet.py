@@ -8,12 +8,11 @@ Colour frames come from images/ (or the video); a scene without colour shows its
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 import numpy as np
 
-from .io import read_depth
+from ..formats import read_depth, read_json
 
 
 def _video_frames(path: Path, picks: list[int]) -> list[np.ndarray]:
@@ -56,7 +55,7 @@ def row(d: Path, count: int, height: int) -> tuple[str, np.ndarray]:
     """A label and ``count`` evenly spaced frames of one VIDEO_DIR, scaled to ``height``."""
     import cv2
 
-    meta = json.loads((d / "meta.json").read_text())
+    meta = read_json(d / "meta.json")
     n = meta["frames"]
     # i * n / count, not the last frame: an orbit's rings then show four different azimuths.
     picks = sorted({i * n // count for i in range(count)})

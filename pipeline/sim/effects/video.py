@@ -20,7 +20,7 @@ class VideoConfig:
 def apply(seq, cfg: VideoConfig, rng) -> None:
     import cv2
 
-    from ..io import to_uint8
+    from ...formats import to_uint8
 
     H, W = seq.size
     path = seq.out / "video.mp4"

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import math
 import os
 import statistics
 import sys
@@ -32,6 +31,8 @@ from pathlib import Path
 import torch
 
 import dist_core as dc
+
+from ..console import Bars, error, say
 
 ROWS = [  # (row name in the table, tracer preset, overrides)
     ("naive", "naive", {}),
@@ -52,15 +53,10 @@ CACHE = Path(os.environ.get("DIST_RECON_CACHE", Path.home() / ".cache" / "dist-r
 def scene_camera(size: int, views: tuple[int, ...] = (0,)) -> dc.Camera:
     """Three-quarter views (60 degrees apart) of the unit sphere filling the frame; the
     feedforward table renders one, as the paper does."""
-    el, dist = math.radians(20), 2.2
-    azs = [math.radians(35 + 60 * v) for v in views]
-    eyes = [[dist * math.cos(el) * math.sin(az), dist * math.sin(el), dist * math.cos(el) * math.cos(az)] for az in azs]
-    half = math.asin(1.0 / dist)  # the bounding sphere just fits
-    f = 0.5 * size / math.tan(half)
-    return dc.Camera.look_at(eyes, [0, 0, 0], [0, 1, 0], (f, f, size / 2, size / 2), (size, size))
+    return dc.Camera.unit_sphere_views(size, [35.0 + 60.0 * v for v in views])
 
 
-def load_scene(prior: str | None, console) -> tuple[dc.Field, str]:
+def load_scene(prior: str | None, bars: Bars) -> tuple[dc.Field, str]:
     if prior:
         dec = dc.Decoder.load(prior)
         code = dec.codes[0] if dec.codes is not None else torch.zeros(dec.spec.code_size)
@@ -70,26 +66,10 @@ def load_scene(prior: str | None, console) -> tuple[dc.Field, str]:
     cfg = FitConfig()
     cache = CACHE / f"bench-chair-8x512-{cfg.iters}it-seed{cfg.seed}"
     if not (cache / "specs.json").exists():
-        console.print(f"fitting the 8x512 DeepSDF decoder to the analytic chair (once; cached in {cache})")
-    with _progress(console, "fitting decoder", FitConfig().iters) as step:
-        dec, code, info = cached_fit(dc.analytic.chair(), dc.DecoderSpec.preset("deepsdf"), cfg, cache, step)
+        say(f"fitting the 8x512 DeepSDF decoder to the analytic chair (once; cached in {cache})")
+    step = lambda it, loss: bars.update("fitting decoder", it + 1, cfg.iters, f"loss {loss:.4f}")  # noqa: E731
+    dec, code, info = cached_fit(dc.analytic.chair(), dc.DecoderSpec.preset("deepsdf"), cfg, cache, step)
     return dec.bind(code), "DeepSDF 8x512/256 decoder fitted to the analytic chair"
-
-
-class _progress:
-    def __init__(self, console, label, total):
-        self.console, self.label, self.total = console, label, total
-
-    def __enter__(self):
-        from rich.progress import Progress
-
-        self.p = Progress(console=self.console, transient=True)
-        self.p.start()
-        self.task = self.p.add_task(self.label, total=self.total)
-        return lambda it, loss: self.p.update(self.task, completed=it + 1, description=f"{self.label} loss {loss:.4f}")
-
-    def __exit__(self, *exc):
-        self.p.stop()
 
 
 def _render(field, cams, cfg):
@@ -97,7 +77,7 @@ def _render(field, cams, cfg):
         return dc.render(field, cams, cfg, silhouette=False)
 
 
-def measure(field, size: int, repeats: int, console) -> list[dict]:
+def measure(field, size: int, repeats: int) -> list[dict]:
     """All rows at one image size (naive at NAIVE_SIZE), each against its size's reference."""
     refs = {}
     rows = []
@@ -130,7 +110,7 @@ def measure(field, size: int, repeats: int, console) -> list[dict]:
             "total_queries": out.stats.queries,
             "march_dtype": str(dc.tracer.resolve_march_dtype(cfg, torch.device("cpu"))).replace("torch.", ""),
         })
-        console.print(f"  {name:<10} {s:>4}px  {rows[-1]['queries']:>9,} queries  {rows[-1]['seconds_median']:8.3f} s  "
+        say(f"  {name:<10} {s:>4}px  {rows[-1]['queries']:>9,} queries  {rows[-1]['seconds_median']:8.3f} s  "
                       f"err mean {rows[-1]['depth_err_mean']:.2e}  p99 {rows[-1]['depth_err_p99']:.2e}  IoU {rows[-1]['iou']:.4f}")
     return rows
 
@@ -142,7 +122,7 @@ def write_outputs(rows: list[dict], out: Path, scene: str) -> None:
         w.writeheader()
         for r in rows:
             w.writerow({k: (f"{r[k]:.3e}" if k.startswith("depth_err") else r[k]) for k in COLUMNS})
-    lines = [f"# Renderer: DIST's feedforward table\n", f"Scene: {scene}. CPU threads: {torch.get_num_threads()}; "
+    lines = ["# Renderer: DIST's feedforward table\n", f"Scene: {scene}. CPU threads: {torch.get_num_threads()}; "
              f"seconds are medians in one process. `queries` counts the march (DIST's #query); "
              f"`total` adds the differentiable step (normals at hits).\n",
              "| row | size | steps | queries | q/pixel | total | march dtype | seconds | depth err mean | depth err p99 | IoU |",
@@ -180,22 +160,22 @@ def _plot(rows, path: Path) -> None:
     plt.close(fig)
 
 
-def renderer_main(args, field, scene: str, console) -> int:
+def renderer_main(args, field, scene: str) -> int:
     sizes = [args.size] if args.size else [512, 128]
     _render(field, scene_camera(16), dc.TracerConfig.preset("dist"))  # first-call warm-up
     rows = []
     for s in sizes:
-        console.print(f"[bold]size {s}x{s}[/]")
-        rows += measure(field, s, args.repeats, console)
+        say(f"size {s}x{s}")
+        rows += measure(field, s, args.repeats)
     write_outputs(rows, Path(args.out), scene)
-    console.print(f"wrote {Path(args.out) / 'renderer.csv'}, renderer.md, renderer.png")
+    say(f"wrote {Path(args.out) / 'renderer.csv'}, renderer.md, renderer.png")
     return 0
 
 
 SIL_SAMPLES = (0, 8, 16, 32)  # interior samples per background hit; 32 is the shipped default
 
 
-def silhouette_rows(field, size: int, repeats: int, console) -> list[dict]:
+def silhouette_rows(field, size: int, repeats: int) -> list[dict]:
     """Queries and seconds of one silhouette-loss step per ``SIL_SAMPLES`` setting, on three
     views of ``field`` against the masks of its 0.92x copy moved 0.04 along x."""
     from dist_core import losses
@@ -223,13 +203,13 @@ def silhouette_rows(field, size: int, repeats: int, console) -> list[dict]:
     base = rows[0]["queries"]
     for r in rows:
         r["queries_vs_surface"] = round(r["queries"] / base, 3)
-        console.print(f"  interior samples {r['interior_samples']:>2}: {r['queries']:>9,} queries "
+        say(f"  interior samples {r['interior_samples']:>2}: {r['queries']:>9,} queries "
                       f"({r['queries_vs_surface']:.3f}x)  {r['seconds_median']:.3f} s  false hits {r['false_hit_share']:.3f}")
     return rows
 
 
-def silhouette_main(args, field, scene: str, console) -> int:
-    rows = silhouette_rows(field, args.size or 128, args.repeats, console)
+def silhouette_main(args, field, scene: str) -> int:
+    rows = silhouette_rows(field, args.size or 128, args.repeats)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     cols = list(rows[0])
@@ -247,13 +227,11 @@ def silhouette_main(args, field, scene: str, console) -> int:
     lines += [f"| {r['interior_samples']} | {r['queries']:,} | {r['queries_vs_surface']:.3f}x | {r['seconds_median']} | "
               f"{r['false_hit_share']:.3f} |" for r in rows]
     (out / "silhouette.md").write_text("\n".join(lines) + "\n")
-    console.print(f"wrote {out / 'silhouette.csv'}, silhouette.md")
+    say(f"wrote {out / 'silhouette.csv'}, silhouette.md")
     return 0
 
 
 def main(argv=None) -> int:
-    from rich.console import Console
-
     p = argparse.ArgumentParser(prog="dist-bench", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     common = argparse.ArgumentParser(add_help=False)
     common.add_argument("--prior", help="a prior folder in DeepSDF's layout (default: the fitted chair decoder)")
@@ -267,13 +245,13 @@ def main(argv=None) -> int:
     sl = sub.add_parser("silhouette", parents=[common], help="the silhouette loss's deepest-f samples: queries and seconds")
     sl.add_argument("--size", type=int, help="image size (default: 128)")
     args = p.parse_args(argv)
-    console = Console(stderr=True)
     torch.set_num_threads(args.threads or os.cpu_count() or 1)
     if args.prior and not (Path(args.prior) / "specs.json").exists():
-        console.print(f"[red]error:[/] {args.prior}: not a prior folder (no specs.json)")
+        error("dist-bench", f"{args.prior}: not a prior folder (no specs.json)")
         return 2
-    field, scene = load_scene(args.prior, console)
-    return (renderer_main if args.cmd == "renderer" else silhouette_main)(args, field, scene, console)
+    with Bars() as bars:
+        field, scene = load_scene(args.prior, bars)
+    return (renderer_main if args.cmd == "renderer" else silhouette_main)(args, field, scene)
 
 
 if __name__ == "__main__":

@@ -2,7 +2,7 @@
 
 Each shape is a union of exact primitives (``primitives.Parts``) built from a seeded
 ``numpy`` generator, so the SDF used for sampling is exact and its sign never fails. Design
-units are metres-like; ``Shape.field`` is already in the canonical frame of DESIGN.md: y up,
+units are metres-like; ``Shape.field`` is already in the canonical frame (docs/conventions.md): y up,
 front towards +z (a chair's backrest and a car's boot at -z, a plane's nose at +z), bbox
 centre at the origin, max distance from it 1 / 1.03.
 

@@ -1,11 +1,11 @@
 """Quality of a trained prior, measured by one command:
 
-    python -m pipeline.prior_eval --prior models/chair [--n-test 20] [--iters 800] [--out DIR]
-    python -m pipeline.prior_eval --compare runs/chair-8x512 runs/chair-8x256 runs/chair-6x192
+    python -m pipeline.priors.evaluate --prior models/chair [--n-test 20] [--iters 800] [--out DIR]
+    python -m pipeline.priors.evaluate --compare runs/chair-8x512 runs/chair-8x256 runs/chair-6x192
 
 Reads the prior's own ``config.yaml`` (written by ``dist-train``) for its category, held-out
-seeds, validation meshes and evaluation settings, then reports Chamfer x1000 (DESIGN.md:
-squared distances, mean per direction, summed; 30,000 points a side, canonical frame):
+seeds, validation meshes and evaluation settings, then reports Chamfer x1000
+(docs/conventions.md: squared distances, mean per direction, summed; 30,000 points a side, canonical frame):
 
 - ``test``: held-out procedural shapes, codes fitted to dense SDF samples with DeepSDF's
   reconstruction protocol (800 Adam steps at lr 5e-3, x0.1 at half, code init N(0, 0.01^2),
@@ -35,9 +35,11 @@ from omegaconf import OmegaConf
 
 import dist_core as dc
 
-from . import sdf_samples
-from .prior import decoder_mesh
-from .train import EvalConfig, TrainApp, clamped_l1, resolve_sources, use_bf16
+from . import samples as sdf_samples
+from .config import EvalConfig, TrainApp
+from .load import decoder_mesh
+from .shapes.sources import missing_folders, resolve_sources
+from .train import clamped_l1, use_bf16
 
 
 def reconstruct(dec: dc.Decoder, pos: np.ndarray, neg: np.ndarray, cfg: EvalConfig,
@@ -94,9 +96,7 @@ def shade(verts: np.ndarray, faces: np.ndarray, size: int = 160) -> np.ndarray:
 
 def render_seconds(dec: dc.Decoder, code: torch.Tensor, size: int = 128, repeats: int = 3) -> float:
     """Median seconds of one ``size`` x ``size`` frame of the prior, ``dist`` preset."""
-    from .bench import scene_camera
-
-    field, cams, cfg = dec.bind(code.detach()), scene_camera(size), dc.TracerConfig.preset("dist")
+    field, cams, cfg = dec.bind(code.detach()), dc.Camera.unit_sphere_views(size), dc.TracerConfig.preset("dist")
     times = []
     with torch.no_grad():
         for _ in range(repeats):
@@ -149,7 +149,7 @@ def evaluate(prior: str | Path, cfg: EvalConfig | None = None, cache: str | Path
     dec = dc.Decoder.load(root)
     names = json.loads((root / "split.json").read_text())["train"]
     clamp = float(p.training.clamp)
-    missing = [m.folder for m in p.source.meshes if not Path(m.folder).is_dir()]
+    missing = missing_folders(p.source)
     split = resolve_sources(p.source, with_meshes=not missing)
     samp = sdf_samples.SamplingConfig(n=cfg.samples, seed=1)  # not the training draw
     sets: dict[str, list[Item]] = {"test": [], "validation": [], "train": [], "mean shape": [],
@@ -277,10 +277,9 @@ def compare(reports: list[dict]) -> str:
 
 
 def main(argv: list[str] | None = None) -> None:
-    from rich.console import Console
-    from rich.progress import Progress
+    from ..console import Bars
 
-    ap = argparse.ArgumentParser(prog="python -m pipeline.prior_eval", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m pipeline.priors.evaluate", description=__doc__.split("\n")[0])
     ap.add_argument("--prior", help="a dist-train output folder")
     ap.add_argument("--compare", nargs="+", metavar="DIR",
                     help="print the accuracy/time table of evaluated priors (their report.json) and exit")
@@ -305,12 +304,9 @@ def main(argv: list[str] | None = None) -> None:
     over = {k: v for k, v in (("n_test", a.n_test), ("n_train", a.n_train), ("iters", a.iters),
                               ("samples", a.samples), ("resolution", a.resolution)) if v is not None}
     cfg = replace(cfg, **over)
-    console = Console()
-    with Progress(console=console, transient=True) as bar:
-        task = bar.add_task("evaluating", total=None)
-        rep = evaluate(a.prior, cfg, a.cache, a.out,
-                       lambda stage, done, total: bar.update(task, completed=done, total=total))
-    console.print(_markdown(rep))
+    with Bars() as bars:
+        rep = evaluate(a.prior, cfg, a.cache, a.out, bars.update)
+    print(_markdown(rep))
 
 
 if __name__ == "__main__":

@@ -22,11 +22,14 @@ import torch
 
 import dist_core as dc
 
-from .observe import load as load_observations, masks_at
-from .poses import load_cameras
-from .prior import load_prior, prior_ref
-from .shapes.primitives import rotation_y_to
-from .stage import InputError, is_done, mark_done, settings_hash, write_json
+from ..errors import InputError
+from ..formats import CAMERAS, Similarity, read_observations, stage_cameras, write_init
+from ..priors.load import load_prior
+from .contract import StageResult, cached, done_key, settings_hash
+from .views import masks_at, silhouettes, spread
+
+NAME = "align"
+KEY_FIGURE = "best_iou"
 
 
 def _least_squares_point(o: np.ndarray, d: np.ndarray) -> np.ndarray:
@@ -110,35 +113,23 @@ def _normalisation(hull: np.ndarray, voxel: np.ndarray, R: np.ndarray) -> tuple[
     return R @ c, 1.03 * float(radius)
 
 
-def silhouette_iou(field, cams: dc.Camera, masks: torch.Tensor, cfg: dc.TracerConfig) -> float:
-    with torch.no_grad():
-        hit = dc.render(field, cams, cfg, silhouette=False, normals=False).hit
-    return float((hit & masks).sum() / (hit | masks).sum().clamp_min(1))
-
-
-def run(cfg, workdir: Path) -> dict:
-    workdir = Path(workdir)
-    key = settings_hash(cfg.align, prior_ref(cfg), (workdir / "cameras.json").read_text(), (workdir / "observe.done.json").read_text())
-    if (done := is_done(workdir, "align", key)) and (workdir / "init.json").exists():
-        return done
-    cams, names = load_cameras(workdir)
-    masks, _ = load_observations(workdir)
+def _align(cfg, workdir: Path) -> dict:
+    cams, names = stage_cameras(workdir)
+    masks, _ = read_observations(workdir)
     if masks is None:
         raise InputError(cfg.input, "no masks/: the alignment needs object masks")
     hull, voxel = visual_hull(cams, masks, cfg.align.hull_resolution)
     up = up_direction(cams)
-    R_up = rotation_y_to(up)
+    R_up = dc.rotation_y_to(up)
 
-    prior = load_prior(cfg)
+    prior = load_prior(cfg.prior_ref)
     code = torch.zeros(prior.spec.code_size)
     field = prior.bind(code)
-    small = cams.to(dtype=torch.float32)
-    sel = np.linspace(0, cams.B - 1, min(cams.B, cfg.align.views)).round().astype(int)
-    small = small[torch.tensor(sel)]
-    factor = cfg.align.image_side / max(small.size)
-    small = small.scaled(factor)
+    sel = spread(cams.B, cfg.align.views)
+    small = cams.to(dtype=torch.float32)[torch.tensor(sel)]
+    small = small.scaled(cfg.align.image_side / max(small.size))
     m = masks_at(masks[sel], small.size)
-    rcfg = dc.TracerConfig.preset(cfg.align.renderer)
+    rcfg = cfg.align.tracer.build()
     hyps = []
 
     def score(theta: float) -> dict:
@@ -147,7 +138,7 @@ def run(cfg, workdir: Path) -> dict:
         sim = dc.Sim3.from_matrix(scale, torch.tensor(R), torch.tensor(centre))
         wf = dc.SimilarityField(field, sim)
         hyps.append({"heading_deg": round(math.degrees(theta) % 360, 2), "heading_rad": theta, "R": R.tolist(),
-                     "t": centre.tolist(), "scale": scale, "iou": silhouette_iou(wf, small, m, wf.bounded(rcfg))})
+                     "t": centre.tolist(), "scale": scale, "iou": dc.iou(silhouettes(wf, small, wf.bounded(rcfg)), m)})
         return hyps[-1]
 
     step = 2 * math.pi / cfg.align.headings
@@ -158,11 +149,16 @@ def run(cfg, workdir: Path) -> dict:
         step /= 2
         theta = best["heading_rad"]
         best = max([best, score(theta - step), score(theta + step)], key=lambda h: h["iou"])
-    scale = best["scale"]
-    write_json(workdir / "init.json", {
-        "sim3": {"scale": scale, "R": best["R"], "t": best["t"]},
-        "code": code.tolist(), "up": up.tolist(), "hull_voxels": int(len(hull)), "hull_voxel_size": voxel.tolist(),
-        "hypotheses": hyps, "best_heading_deg": best["heading_deg"], "best_iou": best["iou"],
-    })
-    return mark_done(workdir, "align", key, {"best_iou": round(best["iou"], 4), "scale": round(scale, 4),
-                                              "heading_deg": best["heading_deg"]})
+    write_init(workdir, code, Similarity(best["scale"], np.array(best["R"]), np.array(best["t"])),
+               up=up.tolist(), hull_voxels=int(len(hull)), hull_voxel_size=voxel.tolist(), hypotheses=hyps,
+               best_heading_deg=best["heading_deg"], best_iou=best["iou"])
+    return {"best_iou": round(best["iou"], 4), "scale": round(best["scale"], 4), "heading_deg": best["heading_deg"]}
+
+
+def run(cfg, workdir: Path, progress=None) -> StageResult:
+    """Reads ``cameras.json`` and ``observe/masks.npy``; writes ``init.json``: the start
+    similarity (``sim3``), the start code (the prior's mean, 0), the up direction, the visual
+    hull's size and every heading hypothesis with its silhouette IoU."""
+    workdir = Path(workdir)
+    key = settings_hash(cfg.align, cfg.prior_ref, (workdir / CAMERAS).read_text(), done_key(workdir, "observe"))
+    return cached(workdir, NAME, key, ["init.json"], lambda: _align(cfg, workdir))

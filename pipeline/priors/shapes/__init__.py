@@ -2,7 +2,7 @@
 
 Both kinds give ``name``, ``category``, ``normalisation``, ``mesh(resolution)``,
 ``surface_points(n, seed, resolution)`` and ``sdf(points [P, 3]) -> [P]`` in the canonical
-frame (DESIGN.md); ``pipeline.sdf_samples`` and ``pipeline.train`` use only these.
+frame (docs/conventions.md); ``priors.samples`` and ``priors.train`` use only these.
 """
 from .meshes import MeshShape, list_meshes, load_shape
 from .procedural import CATEGORIES, VARIANTS, Shape, make

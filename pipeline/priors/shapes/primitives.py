@@ -16,6 +16,7 @@ import numpy as np
 import torch
 
 from dist_core import analytic
+from dist_core.camera import rotation_y_to
 from dist_core.field import Field
 
 BUFFER = 1.03  # DeepSDF's normalisation: max distance from the bbox centre is 1 / 1.03
@@ -96,19 +97,6 @@ def rotation(axis: str, degrees: float) -> np.ndarray:
     if axis == "z":
         return np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
     raise ValueError(f"axis must be x, y or z, got {axis!r}")
-
-
-def rotation_y_to(u: np.ndarray) -> np.ndarray:
-    """A rotation taking the local y axis to the unit vector ``u``."""
-    y = np.array([0.0, 1.0, 0.0])
-    v = np.cross(y, u)
-    s, c = np.linalg.norm(v), float(y @ u)
-    if s < 1e-12:
-        return np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
-    k = v / s
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    ang = math.atan2(s, c)
-    return np.eye(3) + math.sin(ang) * K + (1 - math.cos(ang)) * (K @ K)
 
 
 _RIM = np.stack([np.cos(np.linspace(0, 2 * np.pi, 24, endpoint=False)),

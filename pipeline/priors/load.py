@@ -7,11 +7,11 @@ import numpy as np
 import torch
 
 import dist_core as dc
-from dist_core.decoder import bf16_supported
 
-from .stage import InputError
+from .. import REPO_ROOT
+from ..errors import InputError
 
-MODELS = Path(__file__).resolve().parent.parent / "models"
+MODELS = REPO_ROOT / "models"
 
 
 def known_priors() -> list[str]:
@@ -28,22 +28,18 @@ def prior_path(name: str) -> Path:
     raise InputError(name, f"unknown prior (not a folder with specs.json, nor one of: {known})")
 
 
-def prior_ref(cfg) -> str:
-    """The prior a reconstruction config names: ``prior_dir`` if set, else ``prior.name``."""
-    return str(cfg.prior_dir) if cfg.get("prior_dir") else str(cfg.prior.name)
-
-
-def load_prior(cfg) -> dc.Decoder:
-    dec = dc.Decoder.load(prior_path(prior_ref(cfg)))
+def load_prior(ref: str) -> dc.Decoder:
+    """The fixed prior ``ref`` (a name or a folder): only codes and poses are fitted to it."""
+    dec = dc.Decoder.load(prior_path(ref))
     dec.eval()
     for p in dec.parameters():
-        p.requires_grad_(False)  # the prior is fixed: only the code and the pose are fitted
+        p.requires_grad_(False)
     return dec
 
 
 def decoder_mesh(dec: dc.Decoder, code: torch.Tensor, resolution: int) -> tuple[np.ndarray, np.ndarray]:
     """Marching cubes of the decoder at ``code`` [L] over [-1, 1]^3 (bf16 where fast)."""
-    dtype = torch.bfloat16 if bf16_supported("cpu") else torch.float32
+    dtype = torch.bfloat16 if dc.bf16_supported("cpu") else torch.float32
     field = dec.bind(code.detach()).for_marching(dtype)
     # A trained decoder is only roughly 1-Lipschitz: a looser bound keeps thin parts.
     return dc.marching_cubes(field, resolution=resolution, lipschitz=2.0)

@@ -5,61 +5,35 @@ Sources, first found wins: ``cameras.json`` with per-frame poses, a COLMAP spars
 the frames (SIFT, exhaustive matching for a handful of frames, sequential for video,
 incremental mapping, the largest model kept). pycolmap always gets intrinsics: the ones in
 ``cameras.json`` when given, else a focal-length prior refined by bundle adjustment, since
-pycolmap 4.2.1 crashed here with an unknown focal length (REFERENCE.md). COLMAP's own log goes
-to ``colmap/colmap.log``.
-
-Writes ``cameras.json`` (schema of ``pipeline.sim``; K scaled to the ingested frames) and, from
-SfM, ``points3D.npy`` [P, 3] for the alignment stage.
+pycolmap 4.2.1 crashed on this CPU (in poselib's shared-focal relative pose) when the focal
+length was unknown. COLMAP's own log goes to ``colmap/colmap.log``.
 """
 from __future__ import annotations
 
-import json
 import warnings
 from pathlib import Path
 
 import numpy as np
+import torch
 
-from .stage import InputError, is_done, mark_done, native_output_to, read_json, settings_hash, write_json
+import dist_core as dc
 
+from ..console import native_output_to
+from ..errors import InputError
+from ..formats import CAMERAS, finite_array, read_cameras, read_frame_index, read_json, write_cameras
+from .contract import StageResult, cached, settings_hash
 
-def _frames(workdir: Path) -> tuple[dict, list[str], set[str]]:
-    """frames.json, the kept frame names, and every input frame's name (kept or thinned out)."""
-    doc = read_json(workdir / "frames.json")
-    names = [f["name"] for f in doc["frames"]]
-    return doc, names, set(doc.get("input_names", names))
-
-
-def _check_matrix(v, shape, path, what):
-    a = np.asarray(v, dtype=np.float64)
-    if a.shape != shape or not np.isfinite(a).all():
-        raise InputError(path, f"{what} must be a finite {'x'.join(map(str, shape))} array")
-    return a
+NAME = "poses"
+KEY_FIGURE = "frames_used"
 
 
 def from_cameras_json(path: Path, known: set[str], scale: float):
     """Per-frame (K, R, t) from a cameras.json with poses, or intrinsics only (None poses).
     ``known``: every input frame's name; frames thinned out by ingest may be named."""
-    doc = read_json(path)
-    try:
-        K = _check_matrix(doc["K"], (4,), path, "K")
-        frames = doc.get("frames")
-    except (KeyError, TypeError):
-        raise InputError(path, "needs 'width', 'height' and 'K' = [fx, fy, cx, cy]") from None
-    if K[0] <= 0 or K[1] <= 0:
-        raise InputError(path, f"degenerate intrinsics K = {K.tolist()} (fx, fy must be positive)")
-    if not frames:
-        return K * scale, None
-    poses = {}
-    for f in frames:
-        if not isinstance(f, dict) or "name" not in f or "R" not in f or "t" not in f:
-            raise InputError(path, "each frame needs 'name', 'R' (3x3) and 't' (3)")
-        name = str(f["name"])
-        if name not in known:
-            raise InputError(path, f"names frame {name!r}, which is not among the input frames")
-        Ki = _check_matrix(f.get("K", K), (4,), path, f"K of frame {name}") * scale
-        poses[name] = (Ki, _check_matrix(f["R"], (3, 3), path, f"R of frame {name}"),
-                       _check_matrix(f["t"], (3,), path, f"t of frame {name}"))
-    return K * scale, poses
+    cf = read_cameras(path, known)
+    if not cf.posed:
+        return cf.K * scale, None
+    return cf.K * scale, {n: (cf.Ks[i] * scale, cf.R[i], cf.t[i]) for i, n in enumerate(cf.names)}
 
 
 def from_nerfstudio(path: Path, known: set[str], scale: float):
@@ -67,11 +41,13 @@ def from_nerfstudio(path: Path, known: set[str], scale: float):
     doc = read_json(path)
     by_stem = {}
     for f in doc.get("frames", []):
-        c2w = _check_matrix(f["transform_matrix"], (4, 4), path, "transform_matrix")
+        if not isinstance(f, dict) or "file_path" not in f or "transform_matrix" not in f:
+            raise InputError(path, "each frame needs 'file_path' and 'transform_matrix'")
+        c2w = finite_array(f["transform_matrix"], (4, 4), path, "transform_matrix")
         c2w[:3, 1:3] *= -1
         R = c2w[:3, :3].T
-        K = np.array([f.get("fl_x", doc.get("fl_x")), f.get("fl_y", doc.get("fl_y")),
-                      f.get("cx", doc.get("cx")), f.get("cy", doc.get("cy"))], dtype=np.float64)
+        K = finite_array([f.get(k, doc.get(k)) for k in ("fl_x", "fl_y", "cx", "cy")], (4,), path,
+                         f"intrinsics (fl_x, fl_y, cx, cy) of {f['file_path']}")
         by_stem[Path(f["file_path"]).stem] = (K * scale, R, -R @ c2w[:3, 3])
     unknown = set(by_stem) - known
     if unknown:
@@ -140,19 +116,11 @@ def run_colmap(cfg, workdir: Path, names: list[str], size: tuple[int, int], K_kn
     return _model_poses(rec, names, 1.0), pts
 
 
-def run(cfg, workdir: Path) -> dict:
-    workdir = Path(workdir)
-    frames_doc, names, known = _frames(workdir)
-    src = Path(cfg.input)
-    scale = frames_doc["scale"]
-    size = (frames_doc["width"], frames_doc["height"])
-    inputs = [p for p in (src / "cameras.json", src / "transforms.json") if p.exists()]
-    key = settings_hash(cfg.poses, frames_doc, [p.read_text() for p in inputs])
-    if (done := is_done(workdir, "poses", key)) and (workdir / "cameras.json").exists():
-        return done
+def _poses(cfg, workdir: Path, index, known: set[str]) -> dict:
+    src, names, scale = Path(cfg.input), index.names, index.scale
     K_known, poses, pts, source = None, None, None, None
-    if (src / "cameras.json").exists():
-        K_known, poses = from_cameras_json(src / "cameras.json", known, scale)
+    if (src / CAMERAS).exists():
+        K_known, poses = from_cameras_json(src / CAMERAS, known, scale)
         source = "given" if poses else None
     if poses is None:
         model = next((d for d in (src / "sparse" / "0", src / "sparse") if (d / "images.bin").exists()
@@ -164,7 +132,7 @@ def run(cfg, workdir: Path) -> dict:
         elif (src / "transforms.json").exists():
             poses, source = from_nerfstudio(src / "transforms.json", known, scale), "nerfstudio"
         else:
-            poses, pts = run_colmap(cfg, workdir, names, size, K_known)
+            poses, pts = run_colmap(cfg, workdir, names, index.size, K_known)
             source = "colmap"
     used = [n for n in names if n in poses]
     dropped = [n for n in names if n not in poses]
@@ -174,25 +142,23 @@ def run(cfg, workdir: Path) -> dict:
         where = workdir / "colmap" if source == "colmap" else src
         raise InputError(where, f"only {len(used)} of {len(names)} frames have poses ({source}); "
                                 f"at least {cfg.poses.min_frames} needed")
-    write_json(workdir / "cameras.json", {
-        "width": size[0], "height": size[1], "K": poses[used[0]][0].tolist(), "source": source,
-        "frames": [{"name": n, "K": poses[n][0].tolist(), "R": poses[n][1].tolist(), "t": poses[n][2].tolist()}
-                   for n in used],
-    })
+    f64 = lambda k: torch.tensor(np.stack([poses[n][k] for n in used]), dtype=torch.float64)  # noqa: E731
+    write_cameras(workdir / CAMERAS, dc.Camera(f64(0), f64(1), f64(2), (index.height, index.width)), used, source)
     if pts is not None:
         np.save(workdir / "points3D.npy", pts)
-    return mark_done(workdir, "poses", key, {"poses_source": source, "frames_used": len(used),
-                                              "dropped": dropped, "points3D": 0 if pts is None else len(pts)})
+    return {"poses_source": source, "frames_used": len(used), "dropped": dropped,
+            "points3D": 0 if pts is None else len(pts)}
 
 
-def load_cameras(workdir: Path, dtype=None):
-    """The stage's cameras.json -> (dist_core Camera [B], frame names)."""
-    import torch
-
-    from dist_core import Camera
-
-    doc = json.loads((Path(workdir) / "cameras.json").read_text())
-    fr = doc["frames"]
-    cams = Camera(torch.tensor([f["K"] for f in fr], dtype=torch.float64), torch.tensor([f["R"] for f in fr], dtype=torch.float64),
-                  torch.tensor([f["t"] for f in fr], dtype=torch.float64), (doc["height"], doc["width"]))
-    return (cams if dtype is None else cams.to(dtype=dtype)), [f["name"] for f in fr]
+def run(cfg, workdir: Path, progress=None) -> StageResult:
+    """Reads ``frames.json`` and the input's ``cameras.json`` / COLMAP model /
+    ``transforms.json`` (or the frames, for SfM); writes ``cameras.json`` (K scaled to the
+    ingested frames, ``source`` saying where the poses came from) and, from SfM,
+    ``colmap/`` and ``points3D.npy`` [P, 3]."""
+    workdir = Path(workdir)
+    index = read_frame_index(workdir)
+    src = Path(cfg.input)
+    inputs = [p for p in (src / CAMERAS, src / "transforms.json") if p.exists()]
+    key = settings_hash(cfg.poses, read_json(workdir / "frames.json"), [p.read_text() for p in inputs])
+    known = set(index.input_names)
+    return cached(workdir, NAME, key, [CAMERAS], lambda: _poses(cfg, workdir, index, known))

@@ -19,7 +19,7 @@ it like an official checkpoint:
     out/config.yaml                     the resolved config
     out/log.csv                         one row per epoch
 
-Training follows DeepSDF (REFERENCE.md), scaled to CPU-sized data: per batch
+Training follows DeepSDF (Park et al. 2019), scaled to CPU-sized data: per batch
 ``scenes_per_batch`` shapes x ``samples_per_scene`` samples (half sdf > 0, half <= 0);
 L1 between the prediction and the target, both clamped to +-clamp (``clamped_l1``: same
 value, a gradient that does not vanish outside the band); code regulariser
@@ -35,190 +35,35 @@ from __future__ import annotations
 import csv
 import json
 import shutil
+import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Optional
+from typing import Callable
 
 import numpy as np
 import torch
-from hydra.core.config_store import ConfigStore
-from omegaconf import MISSING, DictConfig, OmegaConf
+from omegaconf import DictConfig, OmegaConf
 
 import dist_core as dc
-from dist_core.decoder import bf16_supported
 
-from . import CONFIG_DIR, sdf_samples
-from .shapes import load_shape, list_meshes, make
+from . import samples as sdf_samples
+from .config import PriorConfig, TrainApp, TrainingConfig
+from .shapes.sources import resolve_sources
 
 LOG_COLUMNS = ["epoch", "loss", "sdf_loss", "reg_loss", "lr_decoder", "lr_codes",
                "epoch_seconds", "train_seconds"]
 
 
-# -- configs ----------------------------------------------------------------------------------
-
-@dataclass
-class MeshFolderConfig:
-    folder: str = MISSING  # .obj/.ply/.off/.stl files; relative paths from the current dir
-    rotate_y_deg: float = 0.0  # turns the folder's front to +z
-    long_axis_x: bool = False  # turn meshes whose z extent exceeds x by 90 degrees (tables)
-    validation: list[str] = field(default_factory=list)  # file stems held out of training
-    repeat: int = 1  # times each of its training meshes is drawn per epoch (a few real among many)
-
-
-@dataclass
-class SourceConfig:
-    category: str = MISSING
-    procedural: bool = True  # procedural shapes of `category` join the training set
-    train_seeds: list[int] = field(default_factory=lambda: [0, 200])  # [start, stop)
-    test_seeds: list[int] = field(default_factory=lambda: [10000, 10020])  # held out
-    meshes: list[MeshFolderConfig] = field(default_factory=list)
-
-
-@dataclass
-class DecoderConfig:
-    code_size: int = 64
-    dims: list[int] = field(default_factory=lambda: [192] * 6)
-    latent_in: list[int] = field(default_factory=lambda: [3])
-    dropout_prob: float = 0.0  # DeepSDF: 0.2 on every hidden layer; 0 disables dropout
-    weight_norm: bool = True
-
-    def spec(self) -> dc.DecoderSpec:
-        n = len(self.dims)
-        return dc.DecoderSpec(
-            code_size=self.code_size, dims=tuple(self.dims),
-            dropout=tuple(range(n)) if self.dropout_prob > 0 else None,
-            dropout_prob=self.dropout_prob, norm_layers=tuple(range(n)),
-            latent_in=tuple(self.latent_in), weight_norm=self.weight_norm)
-
-
-@dataclass
-class SamplesConfig:
-    n: int = 30000  # per shape; DeepSDF uses 500,000
-    uniform_frac: float = 0.06
-    seed: int = 0
-    surface_resolution: int = 128
-
-    def sampling(self) -> sdf_samples.SamplingConfig:
-        return sdf_samples.SamplingConfig(self.n, self.uniform_frac, self.seed, self.surface_resolution)
-
-
-@dataclass
-class TrainingConfig:
-    epochs: int = 500
-    scenes_per_batch: int = 16
-    samples_per_scene: int = 2048
-    lr_decoder: float = 5e-4
-    lr_codes: float = 1e-3
-    lr_halve_every: int = 125  # DeepSDF: 500 of 2001 epochs
-    clamp: float = 0.1
-    code_reg: float = 1e-4
-    code_reg_ramp: int = 25  # epochs; DeepSDF: 100 of 2001
-    code_init_std: float = 1.0  # x 1 / sqrt(code_size)
-    code_max_norm: float = 1.0
-    checkpoint_every: int = 25
-    keep_snapshots: int = 2  # numbered snapshots kept besides latest
-    bf16: str = "auto"  # auto (where the CPU has AVX512-BF16/AMX), on, off
-    seed: int = 0
-    threads: Optional[int] = None  # torch threads; null: torch's default
-    max_minutes: Optional[float] = None  # stop after this much training (checkpointed)
-
-
-@dataclass
-class EvalConfig:
-    n_test: int = 20  # held-out procedural shapes (from source.test_seeds)
-    n_train: int = 20  # training shapes reconstructed from their learned codes
-    iters: int = 800  # DeepSDF's reconstruction: 800 Adam steps, lr x0.1 at half
-    lr: float = 5e-3
-    samples_per_iter: int = 8000
-    bf16: str = "auto"  # the fit's decoder passes in bf16 autocast (auto: where fast)
-    fp32_iters: int = 80  # ... except the last ones, which refine the code in float32
-    code_init_std: float = 0.01
-    code_reg: float = 1e-4
-    samples: int = 100000  # dense SDF samples of each evaluated shape
-    resolution: int = 128  # marching cubes of reconstructions and procedural ground truth
-    chamfer_points: int = 30000
-    grid: int = 8  # shapes in the PNG grid
-
-
-@dataclass
-class PriorConfig:
-    name: str = MISSING
-    source: SourceConfig = field(default_factory=SourceConfig)
-    decoder: DecoderConfig = field(default_factory=DecoderConfig)
-    samples: SamplesConfig = field(default_factory=SamplesConfig)
-    training: TrainingConfig = field(default_factory=TrainingConfig)
-    eval: EvalConfig = field(default_factory=EvalConfig)
-
-
-@dataclass
-class TrainApp:
-    prior: PriorConfig = field(default_factory=PriorConfig)
-    out: str = MISSING
-    cache: str = "~/.cache/dist-recon/sdf_samples"  # sample files, shared by runs with the same settings
-    resume: bool = True
-
-
-ConfigStore.instance().store(name="train_schema", node=TrainApp)
-
-
-def compose(overrides: list[str] | None = None) -> DictConfig:
-    """The training config as ``dist-train`` would build it (for tests and scripts)."""
-    from hydra import compose as h_compose, initialize_config_dir
-
-    with initialize_config_dir(str(CONFIG_DIR), version_base=None):
-        return h_compose("train", overrides=list(overrides or []))
-
-
-# -- shape sources ----------------------------------------------------------------------------
-
-@dataclass
-class Split:
-    """Shapes by role: ``train`` (code order), ``validation`` (held-out meshes), ``test``
-    (held-out procedural)."""
-
-    train: list
-    validation: list
-    test: list
-    repeats: list[int] = field(default_factory=list)  # per training shape: draws per epoch
-
-
-def resolve_sources(src: SourceConfig, with_meshes: bool = True) -> Split:
-    train, val, test, repeats = [], [], [], []
-    if src.procedural:
-        train += [make(src.category, s) for s in range(*src.train_seeds)]
-        repeats += [1] * len(train)
-        test += [make(src.category, s) for s in range(*src.test_seeds)]
-    if with_meshes:
-        for m in src.meshes:
-            held = set(m.validation)
-            paths = list_meshes(m.folder)
-            missing = held - {p.stem for p in paths}
-            if missing:
-                raise ValueError(f"validation meshes not in {m.folder}: {sorted(missing)}")
-            for p in paths:
-                shape = load_shape(p, src.category, m.rotate_y_deg, m.long_axis_x)
-                if p.stem in held:
-                    val.append(shape)
-                else:
-                    train.append(shape)
-                    repeats.append(m.repeat)
-    if not train:
-        raise ValueError("no training shapes: enable source.procedural or add source.meshes")
-    if any(r < 1 for r in repeats):
-        raise ValueError("source.meshes[].repeat must be >= 1")
-    return Split(train, val, test, repeats)
-
-
 # -- training ---------------------------------------------------------------------------------
 
-Progress = Callable[..., None]  # progress(stage, completed, total, **info)
+Progress = Callable[..., None]  # progress(label, completed, total, note="")
 
 
 def use_bf16(mode: str) -> bool:
     mode = str(mode).lower()
     if mode in ("auto",):
-        return bf16_supported("cpu")
+        return dc.bf16_supported("cpu")
     if mode in ("on", "true"):
         return True
     if mode in ("off", "false"):
@@ -396,7 +241,7 @@ def train(cfg: DictConfig | TrainApp, progress: Progress | None = None) -> Train
             logf.flush()
             if epoch % t.checkpoint_every == 0 or epoch == t.epochs:
                 _save(out, dec, emb.weight.detach(), opt, epoch, seconds, t.keep_snapshots)
-            progress("train", epoch, t.epochs, loss=float(tot[0]))
+            progress("train", epoch, t.epochs, f"loss {tot[0]:.5f}")
     if epoch > start and not (out / "ModelParameters" / f"{epoch}.pth").exists():
         _save(out, dec, emb.weight.detach(), opt, epoch, seconds, t.keep_snapshots)
     return TrainResult(out, epoch, start + 1, losses, seconds)
@@ -405,27 +250,22 @@ def train(cfg: DictConfig | TrainApp, progress: Progress | None = None) -> Train
 # -- CLI --------------------------------------------------------------------------------------
 
 def _run(cfg: DictConfig) -> None:
-    from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+    from ..console import Bars, error, say
+    from .shapes.meshes import MeshError
 
-    console = Console()
-    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(),
-                  TimeElapsedColumn(), TextColumn("{task.fields[info]}"), console=console) as bar:
-        tasks: dict[str, int] = {}
-
-        def progress(stage, done, total, **info):
-            if stage not in tasks:
-                tasks[stage] = bar.add_task(stage, total=total, info="")
-            text = f"loss {info['loss']:.5f}" if "loss" in info else ""
-            bar.update(tasks[stage], completed=done, info=text)
-
-        res = train(cfg, progress)
-    console.print(f"{res.out}: epoch {res.epoch} (ran {res.start_epoch}..{res.epoch}), "
-                  f"{res.train_seconds / 60:.1f} min trained")
+    try:
+        with Bars(transient=False) as bars:
+            res = train(cfg, bars.update)
+    except MeshError as e:
+        error("dist-train", str(e))
+        sys.exit(2)
+    say(f"{res.out}: epoch {res.epoch} (ran {res.start_epoch}..{res.epoch}), {res.train_seconds / 60:.1f} min trained")
 
 
 def main() -> None:
     import hydra
+
+    from .. import CONFIG_DIR
 
     hydra.main(version_base=None, config_path=str(CONFIG_DIR), config_name="train")(_run)()
 

@@ -12,10 +12,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .stage import InputError, is_done, mark_done, native_output_to, settings_hash, write_json
+from ..console import native_output_to
+from ..errors import InputError
+from ..formats import FrameIndex, image_files, read_image, write_frames
+from .contract import StageResult, cached, settings_hash
 
+NAME = "ingest"
+KEY_FIGURE = "frames"
 VIDEO_EXT = (".mp4", ".mov", ".avi", ".mkv")
-IMAGE_EXT = (".png", ".jpg", ".jpeg")
 
 
 def find_source(video_dir: Path) -> tuple[str, list[Path]]:
@@ -25,7 +29,7 @@ def find_source(video_dir: Path) -> tuple[str, list[Path]]:
         raise InputError(video_dir, "no such directory")
     img_dir = video_dir / "images"
     if img_dir.is_dir():
-        files = sorted(p for p in img_dir.iterdir() if p.suffix.lower() in IMAGE_EXT)
+        files = image_files(img_dir)
         if not files:
             raise InputError(img_dir, "no .png or .jpg frames")
         return "images", files
@@ -54,10 +58,7 @@ def _read_video(path: Path, log: Path):
 
 def _read_images(files: list[Path]):
     for p in files:
-        img = cv2.imread(str(p), cv2.IMREAD_COLOR)
-        if img is None:
-            raise InputError(p, "unreadable image")
-        yield p.stem, str(p.name), img
+        yield p.stem, str(p.name), read_image(p)
 
 
 def sharpness(img: np.ndarray) -> float:
@@ -65,14 +66,8 @@ def sharpness(img: np.ndarray) -> float:
     return float(cv2.Laplacian(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY), cv2.CV_64F).var())
 
 
-def run(cfg, workdir: Path) -> dict:
-    workdir = Path(workdir)
-    kind, files = find_source(Path(cfg.input))
-    key = settings_hash(cfg.ingest, [str(f) for f in files], [f.stat().st_mtime_ns for f in files])
-    if (done := is_done(workdir, "ingest", key)) and (workdir / "frames.json").exists():
-        return done
+def _ingest(cfg, workdir: Path, kind: str, files: list[Path]) -> dict:
     c = cfg.ingest
-    workdir.mkdir(parents=True, exist_ok=True)
     frames = list(_read_video(files[0], workdir / "ingest.log") if kind == "video" else _read_images(files))
     sizes = {f[2].shape[:2] for f in frames}
     if len(sizes) > 1:
@@ -94,21 +89,20 @@ def run(cfg, workdir: Path) -> dict:
     H, W = frames[0][2].shape[:2]
     scale = min(1.0, c.max_side / max(H, W)) if c.max_side else 1.0
     size = (round(W * scale), round(H * scale))
-    out = workdir / "frames"
-    out.mkdir(parents=True, exist_ok=True)
-    for old in out.glob("*.png"):
-        old.unlink()
-    records = []
+    images, records = {}, []
     for i in keep:
         name, source, img = frames[i]
-        if scale != 1.0:
-            img = cv2.resize(img, size, interpolation=cv2.INTER_AREA)
-        cv2.imwrite(str(out / f"{name}.png"), img)
+        images[name] = cv2.resize(img, size, interpolation=cv2.INTER_AREA) if scale != 1.0 else img
         records.append({"name": name, "source": source, "index": i, "sharpness": round(sharp[i], 2)})
-    write_json(workdir / "frames.json", {
-        "source_kind": kind, "width": size[0], "height": size[1], "source_size": [W, H], "scale": scale,
-        "frames": records, "rejected_blurry": [frames[i][0] for i in rejected],
-        "input_names": [f[0] for f in frames],  # every input frame, kept or not (pose files may name any)
-    })
-    return mark_done(workdir, "ingest", key, {"frames": len(records), "rejected_blurry": len(rejected),
-                                               "size": [size[0], size[1]]})
+    write_frames(workdir, FrameIndex(size[0], size[1], [W, H], scale, kind, records,
+                                     [frames[i][0] for i in rejected], [f[0] for f in frames]), images)
+    return {"frames": len(records), "rejected_blurry": len(rejected), "size": [size[0], size[1]]}
+
+
+def run(cfg, workdir: Path, progress=None) -> StageResult:
+    """Reads the input's video or ``images/``; writes ``frames/<name>.png`` and ``frames.json``
+    (the kept frames, their size, the resize scale, the blurry frames rejected)."""
+    workdir = Path(workdir)
+    kind, files = find_source(Path(cfg.input))
+    key = settings_hash(cfg.ingest, [str(f) for f in files], [f.stat().st_mtime_ns for f in files])
+    return cached(workdir, NAME, key, ["frames.json"], lambda: _ingest(cfg, workdir, kind, files))

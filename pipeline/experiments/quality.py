@@ -1,6 +1,6 @@
 """The pipeline's quality table, measured by one command:
 
-    python -m pipeline.quality [--categories chair plane car] [--n 10 5 5] [--out docs/quality]
+    python -m pipeline.experiments.quality [--categories chair plane car] [--n 10 5 5] [--out docs/quality]
                                [--work outputs/quality] [-- dist-recon overrides ...]
 
 For each category, the first ``--n`` held-out seeds of its prior (``models/<cat>/config.yaml``,
@@ -28,7 +28,8 @@ from pathlib import Path
 
 from omegaconf import OmegaConf
 
-from .prior import MODELS
+from ..formats import read_report
+from ..priors.load import MODELS
 
 MODES = {"true cameras": "given", "COLMAP": "intrinsics"}  # mode -> the scene's cameras setting
 
@@ -64,7 +65,7 @@ def one(category: str, seed: int, mode: str, work: Path, overrides: list[str], s
     seconds = time.perf_counter() - t0
     if rc:
         return {"run": tag, "error": f"dist-recon exited {rc} (see {run / 'dist-recon.log'})", "seconds": seconds}
-    rep = json.loads((run / "report.json").read_text())
+    rep = read_report(run)
     res = {"run": tag, "category": category, "seed": seed, "mode": mode, "seconds": round(seconds, 1),
            "chamfer_x1000": rep["chamfer_x1000"], "camera_centre_rmse_relative": rep.get("camera_centre_rmse_relative"),
            "frames_used": rep["stages"]["poses"].get("frames_used"),
@@ -111,12 +112,11 @@ def shape_counts(categories: list[str], n: list[int]) -> dict[str, int]:
 
 
 def main(argv: list[str] | None = None) -> None:
-    from rich.console import Console
-    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+    from ..console import Bars, say
 
     argv = sys.argv[1:] if argv is None else argv
     overrides = argv[argv.index("--") + 1:] if "--" in argv else []
-    ap = argparse.ArgumentParser(prog="python -m pipeline.quality", description=__doc__.split("\n")[0])
+    ap = argparse.ArgumentParser(prog="python -m pipeline.experiments.quality", description=__doc__.split("\n")[0])
     ap.add_argument("--categories", nargs="+", default=["chair", "plane", "car"])
     ap.add_argument("--n", type=int, nargs="+", default=[5],
                     help="held-out shapes per category: one count for all, or one per --categories entry")
@@ -131,7 +131,6 @@ def main(argv: list[str] | None = None) -> None:
         counts = shape_counts(a.categories, a.n)
     except ValueError as e:
         ap.error(str(e))
-    console = Console(stderr=True)
     work = Path(a.work)
     ceilings, jobs = {}, []
     for cat in a.categories:
@@ -141,26 +140,24 @@ def main(argv: list[str] | None = None) -> None:
         ceilings[cat] = ceiling(cat, seeds)
         jobs += [(cat, seed, mode) for seed in seeds for mode in a.modes]
     results = []
-    with Progress(TextColumn("quality"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                  console=console) as bar, ThreadPoolExecutor(max(1, a.jobs)) as pool:
+    with Bars(transient=False) as bars, ThreadPoolExecutor(max(1, a.jobs)) as pool:
         if a.report_only:  # shapes finished in every mode only, so the modes compare like with like
             jobs = [j for j in jobs if all((work / "runs" / _tag(j[0], j[1], m) / "quality.json").exists() for m in a.modes)]
-        task = bar.add_task("", total=len(jobs))
         futures = [pool.submit(one, *j, work, overrides, a.scene) for j in jobs]
         for fut in futures:  # in submission order, so the table's order does not depend on timing
             r = fut.result()
             results.append(r)
-            bar.advance(task)
-            console.print(f"{r['run']}: " + (r["error"] if "error" in r else
-                          f"Chamfer x1000 {r['chamfer_x1000']:.3f}, {r['seconds']:.0f} s, "
-                          f"{r['frames_used']}/{r['frames']} frames posed"), highlight=False)
+            bars.advance("quality", total=len(jobs))
+            say(f"{r['run']}: " + (r["error"] if "error" in r else
+                f"Chamfer x1000 {r['chamfer_x1000']:.3f}, {r['seconds']:.0f} s, "
+                f"{r['frames_used']}/{r['frames']} frames posed"))
     if a.report_only:  # the ceiling over the same shapes as the runs
         ran = {(r["category"], r["seed"]) for r in results if "category" in r}
         ceilings = {c: ceiling(c, sorted(sd for cc, sd in ran if cc == c)) for c in ceilings}
     md = table(results, ceilings)
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    cmd = "python -m pipeline.quality " + " ".join(argv)
+    cmd = "python -m pipeline.experiments.quality " + " ".join(argv)
     out.with_suffix(".md").write_text(f"<!-- made by: {cmd} -->\n{md}\n")
     out.with_suffix(".json").write_text(json.dumps({"command": cmd, "ceilings": ceilings, "runs": results}, indent=1))
     print(md)

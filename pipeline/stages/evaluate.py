@@ -1,24 +1,28 @@
 """Stage ``evaluate``: metrics against ``gt/`` when present, and the report.
 
 COLMAP's world frame is arbitrary, so the estimated world is first mapped to the true world
-by the similarity that best fits the estimated camera centres to the true ones (Umeyama),
-then to the canonical frame by the inverse of the true similarity; Chamfer (x1000, DESIGN.md
-protocol, 30,000 points a side) is taken there against ``gt/mesh_canonical.ply``. The
-camera-centre residual of that fit is reported too. Writes ``report.json`` and ``report.md``.
+by the similarity that best fits the estimated camera centres (the refined ones where
+optimize refined them) to the true ones (Umeyama), then to the canonical frame by the inverse
+of the true similarity; Chamfer (x1000, docs/conventions.md, 30,000 points a side) is taken
+there against ``gt/mesh_canonical.ply``. The camera-centre residual of that fit is reported
+too. Always runs: it is cheap, and the report says what this run did.
 """
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
 import numpy as np
 import trimesh
-from omegaconf import OmegaConf
 
 import dist_core as dc
 
-from .prior import prior_ref
-from .stage import STAGES, read_json, write_json
+from ..formats import read_cameras, read_run_log, read_similarity, stage_cameras, write_report
+from .contract import StageResult, done_summary
+
+NAME = "evaluate"
+KEY_FIGURE = "chamfer_x1000"
 
 
 def umeyama(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
@@ -34,22 +38,22 @@ def umeyama(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.nda
     return s, R, mu_d - s * R @ mu_s
 
 
-def _centres(doc: dict) -> dict[str, np.ndarray]:
-    return {f["name"]: -np.asarray(f["R"]).T @ np.asarray(f["t"]) for f in doc["frames"]}
+def _centres(cams: dc.Camera, names: list[str]) -> dict[str, np.ndarray]:
+    return dict(zip(names, cams.centers.double().numpy()))
 
 
 def chamfer_vs_gt(workdir: Path, gt: Path, n_points: int, seed: int) -> dict:
     est_world = trimesh.load(workdir / "mesh.ply", force="mesh")
-    est = _centres(read_json(workdir / "cameras.json"))
-    true = _centres(read_json(gt / "cameras.json"))
+    est = _centres(*stage_cameras(workdir, refined=True))
+    true_cams = read_cameras(gt / "cameras.json")
+    true = _centres(true_cams.camera(), true_cams.names)
     common = sorted(set(est) & set(true))
     A = np.array([est[n] for n in common])
     B = np.array([true[n] for n in common])
     s, R, t = umeyama(A, B)
     resid = np.linalg.norm((s * A @ R.T + t) - B, axis=1)
-    g = read_json(gt / "sim3.json")
-    gs, gR, gt_t = float(g["scale"]), np.asarray(g["R"]), np.asarray(g["t"])
-    v = (s * np.asarray(est_world.vertices) @ R.T + t - gt_t) @ gR / gs  # est world -> true world -> canonical
+    g = read_similarity(gt / "sim3.json")
+    v = (s * np.asarray(est_world.vertices) @ R.T + t - g.t) @ g.R / g.scale  # est world -> true world -> canonical
     gt_mesh = trimesh.load(gt / "mesh_canonical.ply", force="mesh")
     if len(est_world.faces) == 0:
         return {"chamfer_x1000": None, "camera_centre_rmse": float(np.sqrt((resid ** 2).mean())), "note": "empty mesh"}
@@ -61,22 +65,8 @@ def chamfer_vs_gt(workdir: Path, gt: Path, n_points: int, seed: int) -> dict:
             "cameras_compared": len(common), "umeyama_scale": s}
 
 
-def run(cfg, workdir: Path, timings: dict) -> dict:
-    workdir = Path(workdir)
-    gt = Path(cfg.input) / "gt"
-    metrics = chamfer_vs_gt(workdir, gt, cfg.evaluate.n_points, cfg.seed) if (gt / "mesh_canonical.ply").exists() else {"chamfer_x1000": None}
-    done = {s: read_json(workdir / f"{s}.done.json") for s in STAGES if (workdir / f"{s}.done.json").exists()}
-    report = {
-        **metrics,
-        "stages": {s: {"seconds": round(timings.get(s) or 0.0, 2), "skipped": timings.get(s) is None,
-                       **{k: v for k, v in done.get(s, {}).items() if k != "key"}} for s in STAGES},
-        "settings": OmegaConf.to_container(cfg, resolve=True),
-        "frames_used": done.get("poses", {}).get("frames_used"),
-        "poses_source": done.get("poses", {}).get("poses_source"),
-        "mesh": str(workdir / "mesh.ply"),
-    }
-    write_json(workdir / "report.json", report)
-    lines = ["# dist-recon report", "", f"input: `{cfg.input}`  prior: `{prior_ref(cfg)}`", "",
+def _markdown(cfg, report: dict, metrics: dict) -> str:
+    lines = ["# dist-recon report", "", f"input: `{cfg.input}`  prior: `{cfg.prior_ref}`", "",
              f"- Chamfer x1000 (canonical, vs gt): {_fmt(report['chamfer_x1000'])}",
              f"- camera-centre RMSE after similarity fit: {_fmt(metrics.get('camera_centre_rmse'))}",
              f"- frames used: {report['frames_used']} (poses: {report['poses_source']})",
@@ -85,8 +75,37 @@ def run(cfg, workdir: Path, timings: dict) -> dict:
         extra = ", ".join(f"{k}={json.dumps(x)}" for k, x in v.items() if k not in ("seconds", "skipped"))
         lines.append(f"| {s} | {v['seconds']}{' (done before)' if v['skipped'] else ''} | {extra} |")
     lines += ["", "Overlays: `overlays/` (green: rendered silhouette, red: mask outline); previews: `optim/previews/`."]
-    (workdir / "report.md").write_text("\n".join(lines) + "\n")
-    return report
+    return "\n".join(lines) + "\n"
+
+
+def run(cfg, workdir: Path, progress=None) -> StageResult:
+    """Reads ``mesh.ply``, the (refined) cameras, every stage's done marker, ``run.json`` and
+    the input's ``gt/``; writes ``report.json`` and ``report.md``."""
+    from . import REGISTRY  # the stages before this one, in order
+
+    workdir = Path(workdir)
+    gt = Path(cfg.input) / "gt"
+    metrics = chamfer_vs_gt(workdir, gt, cfg.evaluate.n_points, cfg.seed) if (gt / "mesh_canonical.ply").exists() \
+        else {"chamfer_x1000": None}
+    this_run = read_run_log(workdir).get("stages", {})
+    stages = {}
+    for st in REGISTRY:
+        if st.NAME == NAME:
+            continue
+        now = this_run.get(st.NAME, {})
+        stages[st.NAME] = {"seconds": round(now.get("seconds", 0.0), 2), "skipped": not now.get("ran", False),
+                           **{k: v for k, v in (done_summary(workdir, st.NAME) or {}).items() if k != "seconds"}}
+    poses = stages.get("poses", {})
+    report = {
+        **metrics,
+        "stages": stages,
+        "settings": dataclasses.asdict(cfg) if dataclasses.is_dataclass(cfg) else dict(cfg),
+        "frames_used": poses.get("frames_used"),
+        "poses_source": poses.get("poses_source"),
+        "mesh": str(workdir / "mesh.ply"),
+    }
+    write_report(workdir, report, _markdown(cfg, report, metrics))
+    return StageResult(NAME, {"chamfer_x1000": report["chamfer_x1000"]}, True, 0.0)
 
 
 def _fmt(v):

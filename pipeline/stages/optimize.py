@@ -26,7 +26,6 @@ over ``val_views`` fixed whole views when that beats the last one's by more than
 deepest-f silhouette: IoU 0.56 to 0.30), not a selector, since IoUs at ``image_side`` differ
 by ~0.01 between equally good states (chair 10000: kept step 50 at 0.803 over the last at
 0.792 turned Chamfer x1000 1.01 into 1.51).
-Writes ``optim/ckpt.pt``, ``optim/log.csv``, ``optim/result.json``, ``optim/previews/``.
 """
 from __future__ import annotations
 
@@ -41,10 +40,14 @@ import torch
 import dist_core as dc
 from dist_core import losses
 
-from .observe import load as load_observations, masks_at
-from .poses import load_cameras
-from .prior import load_prior, prior_ref
-from .stage import is_done, mark_done, read_json, settings_hash, write_json
+from ..formats import (CAMERAS, REFINED_CAMERAS, Fit, Similarity, read_cameras, read_frame, read_init, read_observations,
+                       write_cameras, write_result)
+from ..priors.load import load_prior
+from .contract import StageResult, cached, settings_hash
+from .views import masks_at, overlay, silhouettes, spread
+
+NAME = "optimize"
+KEY_FIGURE = "mean_iou"
 
 
 def outline_band(masks: np.ndarray, frac: float = 0.015) -> list[np.ndarray]:
@@ -69,15 +72,16 @@ class Problem:
 
     def __init__(self, cfg, workdir: Path):
         self.cfg = cfg
-        cams, self.names = load_cameras(workdir, dtype=torch.float32)
-        masks, depth = load_observations(workdir)
+        posed = read_cameras(workdir / CAMERAS)
+        cams, self.names, self.poses_source = posed.camera(torch.float32), posed.names, posed.source
+        self.posed_K = torch.tensor(posed.Ks, dtype=torch.float64)  # exact, for the refined cameras' file
+        masks, depth = read_observations(workdir)
         factor = cfg.optim.image_side / max(cams.size)
         self.full_cams, self.cams = cams, cams.scaled(factor)
         size = self.cams.size
         self.masks = None if masks is None else masks_at(masks, size)
         self.full_masks = None if masks is None else torch.tensor(masks > 0.5)
-        poses = read_json(workdir / "poses.done.json")
-        self.use_depth = depth is not None and poses["poses_source"] != "colmap" and cfg.optim.w_depth > 0
+        self.use_depth = depth is not None and self.poses_source != "colmap" and cfg.optim.w_depth > 0
         self.depth = self.full_depth = None
         if self.use_depth:
             self.full_depth = torch.tensor(depth)
@@ -87,13 +91,13 @@ class Problem:
         self.use_photo = cfg.optim.w_photo > 0
         if self.use_photo:
             self._photometric(workdir)
-        self.prior = load_prior(cfg)
-        self.rcfg = dc.TracerConfig.preset(cfg.optim.renderer, gradient=cfg.optim.gradient)
+        self.prior = load_prior(cfg.prior_ref)
+        self.rcfg = cfg.optim.tracer.build()
 
     def _photometric(self, workdir: Path) -> None:
         """Colours at full and optimisation size, and each view's partner: the nearest other
         camera centre (most overlap, fewest occlusions)."""
-        imgs = np.stack([cv2.imread(str(workdir / "frames" / f"{n}.png"))[..., ::-1] for n in self.names])
+        imgs = np.stack([read_frame(workdir, n, rgb=True) for n in self.names])
         self.full_rgb = torch.tensor(imgs.astype(np.float32) / 255)
         h, w = self.cams.size
         self.small_rgb = torch.nn.functional.interpolate(self.full_rgb.permute(0, 3, 1, 2), size=(h, w),
@@ -120,6 +124,11 @@ class Problem:
     def field(self, code, sim):
         return dc.SimilarityField(self.prior.bind(code), sim)
 
+    def render(self, wf: dc.SimilarityField, cams: dc.Camera, **kw) -> dc.RenderOutput:
+        """``wf`` rendered with the stage's tracer, bounded by the world image of the
+        canonical unit sphere."""
+        return dc.render(wf, cams, wf.bounded(self.rcfg), **kw)
+
     def views(self, cams: dc.Camera, views, delta):
         """cams[views], moved by the per-camera pose updates delta [B, 6] when refined."""
         return cams[views] if delta is None else cams[views].updated(delta[views].to(cams.K.dtype))
@@ -131,16 +140,16 @@ class Problem:
         wf = self.field(code, sim)
         if pix is None:
             mask = None if self.masks is None else self.masks[views]
-            out = dc.render(wf, self.views(self.cams, views, delta), wf.bounded(self.rcfg), normals=False,
-                            background=None if mask is None else ~mask)
+            out = self.render(wf, self.views(self.cams, views, delta), normals=False,
+                              background=None if mask is None else ~mask)
             depth = None if self.depth is None else self.depth[views]
             rgb = self.small_rgb[views] if self.use_photo else None
         else:
             uv = pixel_uv(pix, self.full_cams.size[1]).to(self.full_cams.K.dtype)
             take = lambda a: None if a is None else torch.gather(a[views].flatten(1), 1, pix)  # noqa: E731
             mask, depth = take(self.full_masks), take(self.full_depth)
-            out = dc.render(wf, self.views(self.full_cams, views, delta), wf.bounded(self.rcfg), uv=uv, normals=False,
-                            background=None if mask is None else ~mask)
+            out = self.render(wf, self.views(self.full_cams, views, delta), uv=uv, normals=False,
+                              background=None if mask is None else ~mask)
             rgb = self.full_rgb[views].flatten(1, 2)[torch.arange(len(views))[:, None], pix] if self.use_photo else None
         terms = {"code": self.cfg.optim.w_code * losses.code_regularizer(code)}
         if mask is not None:
@@ -156,18 +165,18 @@ class Problem:
             v2 = self.partner[views]
             cam2 = self.views(self.cams, v2, delta)
             with torch.no_grad():  # the partner's depth only decides visibility (DIST's warp)
-                o2 = dc.render(wf, cam2, wf.bounded(self.rcfg), silhouette=False, normals=False)
+                o2 = self.render(wf, cam2, silhouette=False, normals=False)
             depth2 = torch.where(o2.hit, o2.depth, torch.zeros_like(o2.depth))
             terms["photo"] = self.cfg.optim.w_photo * losses.warp_loss(out, cam2, rgb, self.small_rgb[v2], depth2)
         if delta is not None:  # pose updates stay small: SfM is right up to noise
             terms["cameras"] = self.cfg.optim.w_cam * delta.pow(2).sum(1).mean()
-        iou = float((out.hit & mask).sum() / (out.hit | mask).sum().clamp_min(1)) if mask is not None else float("nan")
+        iou = dc.iou(out.hit, mask) if mask is not None else float("nan")
         return sum(terms.values()), terms, iou, out
 
 
-def _params(init: dict, code0: torch.Tensor):
-    s = init["sim3"]
-    sim = dc.Sim3.from_matrix(s["scale"], torch.tensor(s["R"]), torch.tensor(s["t"]))
+def _params(start: Similarity, code0: torch.Tensor):
+    """The optimised tensors: the code [L] and the similarity's parameters, from a start."""
+    sim = start.sim3()
     code = code0.clone().requires_grad_(True)
     for p in sim.parameters():
         p.requires_grad_(True)
@@ -231,8 +240,7 @@ def view_overlaps(prob: "Problem", code, sim, delta, views, chunk: int = 8) -> t
     with torch.no_grad():
         wf = prob.field(code, sim)
         for c in torch.as_tensor(views).split(chunk):
-            hit = dc.render(wf, prob.views(prob.cams, c, delta), wf.bounded(prob.rcfg), silhouette=False,
-                            normals=False).hit.flatten(1)
+            hit = silhouettes(wf, prob.views(prob.cams, c, delta), wf.bounded(prob.rcfg)).flatten(1)
             m = prob.masks[c].flatten(1)
             inter.append((hit & m).sum(1))
             union.append((hit | m).sum(1))
@@ -241,7 +249,7 @@ def view_overlaps(prob: "Problem", code, sim, delta, views, chunk: int = 8) -> t
 
 def _val_views(prob: "Problem") -> np.ndarray:
     """``val_views`` views spread evenly over the sequence (the same ones every time)."""
-    return np.linspace(0, prob.cams.B - 1, min(prob.cams.B, prob.cfg.optim.val_views)).round().astype(int)
+    return spread(prob.cams.B, prob.cfg.optim.val_views)
 
 
 def _val_iou(prob: "Problem", code, sim, delta) -> float:
@@ -258,32 +266,21 @@ def _snapshot(prob: "Problem", code, sim, delta, it: int) -> dict | None:
     return {"it": it, "val_iou": _val_iou(prob, code, sim, delta), **_state(code, sim, delta)}
 
 
-def _write_cameras(src: Path, dst: Path, cams: dc.Camera) -> None:
-    """``src`` (the poses stage's cameras.json) with the refined poses."""
-    doc = read_json(src)
-    for f, R, t in zip(doc["frames"], cams.R.tolist(), cams.t.tolist()):
-        f["R"], f["t"] = R, t
-    write_json(dst, doc)
-
-
 def _save(path: Path, state: dict) -> None:
     tmp = path.with_suffix(".tmp")
     torch.save(state, tmp)
     tmp.replace(path)  # atomic: a kill never leaves half a checkpoint
 
 
-def _preview(prob: Problem, code, sim, frames_dir: Path, out: Path, view: int = 0) -> None:
+def _preview(prob: Problem, code, sim, workdir: Path, out: Path, view: int = 0) -> None:
+    """One view at ``image_side``: the silhouette over the frame, beside the normal map."""
     with torch.no_grad():
         wf = prob.field(code, sim)
-        o = dc.render(wf, prob.cams[[view]], wf.bounded(prob.rcfg))
+        o = prob.render(wf, prob.cams[[view]])
     H, W = prob.cams.size
-    img = cv2.resize(cv2.imread(str(frames_dir / f"{prob.names[view]}.png")), (W, H), interpolation=cv2.INTER_AREA)
+    img = cv2.resize(read_frame(workdir, prob.names[view]), (W, H), interpolation=cv2.INTER_AREA)
     hit = o.hit[0].numpy()
-    over = img.copy()
-    over[hit] = (0.5 * over[hit] + 0.5 * np.array([60, 200, 60])).astype(np.uint8)
-    if prob.masks is not None:
-        edge = cv2.morphologyEx(prob.masks[view].numpy().astype(np.uint8), cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 0
-        over[edge] = (0, 0, 255)
+    over = overlay(img, hit, None if prob.masks is None else prob.masks[view].numpy())
     nrm = ((o.normal[0].numpy() * 0.5 + 0.5) * 255 * hit[..., None]).astype(np.uint8)[..., ::-1]
     cv2.imwrite(str(out), np.concatenate([over, nrm], 1))
 
@@ -300,25 +297,25 @@ def start_candidates(codes: torch.Tensor, k: int, seed: int) -> list[int]:
     return list(dict.fromkeys(int(((X - c) ** 2).sum(1).argmin()) for c in centres))
 
 
-def _start_code(cfg, prob: Problem, init: dict) -> tuple[torch.Tensor, dict | None]:
+def _start_code(cfg, prob: Problem, init: Fit) -> tuple[torch.Tensor, dict | None]:
     """The code the fit starts from: the aligned mean code or, with ``start_candidates`` > 0
     and training codes in the prior, whichever of the mean code and that many training codes
     has the best silhouette IoU over the validation views at the aligned similarity. Where a
-    fit ends depends on where it starts (README: of three chairs two end better from the
-    chosen training code, one worse)."""
-    mean = torch.tensor(init["code"], dtype=torch.float32)
+    fit ends depends on where it starts (docs/reconstruction.md: of three chairs two end
+    better from the chosen training code, one worse)."""
+    mean = init.code
     k, codes = cfg.optim.start_candidates, prob.prior.codes
     if not k or codes is None or prob.masks is None:
         return mean, None
     rows = start_candidates(codes, k, cfg.seed)
     cands = [mean] + [codes[i].float() for i in rows]
-    _, sim = _params(init, mean)
+    _, sim = _params(init.sim, mean)
     ious = [_val_iou(prob, c, sim, None) for c in cands]
     best = int(np.argmax(ious))
     return cands[best].clone(), {"training_rows": [None] + rows, "val_iou": ious, "chosen": best}
 
 
-def _restarts(cfg, prob: Problem, init: dict, rng: np.random.Generator, code0: torch.Tensor):
+def _restarts(cfg, prob: Problem, init: Fit, rng: np.random.Generator, code0: torch.Tensor):
     """The start code plus random codes, a few steps each; the lowest final loss wins."""
     L = prob.prior.spec.code_size
     starts = [code0]
@@ -327,7 +324,7 @@ def _restarts(cfg, prob: Problem, init: dict, rng: np.random.Generator, code0: t
         return starts[0], []
     scores = []
     for s in starts:
-        code, sim = _params(init, s)
+        code, sim = _params(init.sim, s)
         opt = _optimizer(cfg, code, sim)
         for _ in range(cfg.optim.restart_iters):
             loss, *_ = prob.loss(code, sim, *prob.sample(rng))
@@ -338,15 +335,11 @@ def _restarts(cfg, prob: Problem, init: dict, rng: np.random.Generator, code0: t
     return starts[int(np.argmin(scores))], scores
 
 
-def run(cfg, workdir: Path, progress=None) -> dict:
-    workdir = Path(workdir)
-    key = settings_hash(cfg.optim, prior_ref(cfg), cfg.seed, (workdir / "init.json").read_text())
-    if done := is_done(workdir, "optimize", key):
-        return done
+def _optimize(cfg, workdir: Path, key: str, progress) -> dict:
     out = workdir / "optim"
     (out / "previews").mkdir(parents=True, exist_ok=True)
     prob = Problem(cfg, workdir)
-    init = read_json(workdir / "init.json")
+    init = read_init(workdir)
     ckpt_path = out / "ckpt.pt"
     ckpt = torch.load(ckpt_path, weights_only=False) if ckpt_path.exists() else None
     if ckpt is not None and (ckpt["key"] != key or ckpt.get("layout") != CKPT_LAYOUT):
@@ -356,12 +349,12 @@ def run(cfg, workdir: Path, progress=None) -> dict:
         rng = np.random.default_rng(cfg.seed)
         start_code, start = _start_code(cfg, prob, init)
         code0, restart_scores = _restarts(cfg, prob, init, rng, start_code)
-        code, sim = _params(init, code0)
+        code, sim = _params(init.sim, code0)
         delta = _camera_delta(cfg, prob.cams.B)
         opt = _optimizer(cfg, code, sim, delta)
         start_it, rows, elapsed, best = 0, [], 0.0, _snapshot(prob, code, sim, delta, 0)
     else:
-        code, sim = _params(init, ckpt["state"]["code"])
+        code, sim = _params(init.sim, ckpt["state"]["code"])
         delta = _camera_delta(cfg, prob.cams.B)
         _restore(ckpt["state"], code, sim, delta)
         opt = _optimizer(cfg, code, sim, delta)
@@ -371,7 +364,6 @@ def run(cfg, workdir: Path, progress=None) -> dict:
         start_it, rows, elapsed, restart_scores = ckpt["it"], ckpt["rows"], ckpt["elapsed"], ckpt["restart_scores"]
         start = ckpt["start"]
         best = ckpt["best"]
-    frames_dir = workdir / "frames"
     for it in range(start_it, cfg.optim.iters):
         _set_lr(cfg, opt, it)
         loss, terms, iou, _ = prob.loss(code, sim, *prob.sample(rng), delta=delta)
@@ -381,9 +373,9 @@ def run(cfg, workdir: Path, progress=None) -> dict:
         rows.append({"iter": it, "loss": float(loss), **{k: float(v) for k, v in terms.items()}, "iou": round(iou, 4),
                      "scale": float(sim.scale), "seconds": round(elapsed + time.perf_counter() - t0, 2)})
         if progress:
-            progress(it + 1, cfg.optim.iters, rows[-1])
+            progress(it + 1, cfg.optim.iters, f"loss {rows[-1]['loss']:.4f} IoU {rows[-1]['iou']:.3f}")
         if (it + 1) % cfg.optim.preview_every == 0 or it + 1 == cfg.optim.iters:
-            _preview(prob, code, sim, frames_dir, out / "previews" / f"iter_{it + 1:04d}.png")
+            _preview(prob, code, sim, workdir, out / "previews" / f"iter_{it + 1:04d}.png")
         last = it + 1 == cfg.optim.iters
         if (it + 1) % cfg.optim.val_every == 0 or last:
             now = _snapshot(prob, code, sim, delta, it + 1)
@@ -412,9 +404,7 @@ def run(cfg, workdir: Path, progress=None) -> dict:
             final_iou = float(np.mean(inter / np.maximum(union, 1)))  # the mean of the views' IoUs
         else:
             final_iou = None
-    result = {"code": code.detach().tolist(),
-              "sim3": {"scale": float(sim.scale), "R": sim.R.detach().tolist(), "t": sim.trans.detach().tolist()},
-              "iters": cfg.optim.iters, "final_loss": rows[-1]["loss"] if rows else None,
+    result = {"iters": cfg.optim.iters, "final_loss": rows[-1]["loss"] if rows else None,
               "mean_iou_all_views": None if final_iou is None else float(final_iou),
               "used_depth": prob.use_depth, "restart_losses": restart_scores, "start": start,
               "kept_iter": kept, "last_val_iou": last_iou,
@@ -423,7 +413,21 @@ def run(cfg, workdir: Path, progress=None) -> dict:
         result["camera_updates"] = {"names": prob.names, "delta": delta.detach().tolist(),
                                     "max_rotation_deg": float(delta[:, :3].norm(dim=1).max().rad2deg()),
                                     "max_translation": float(delta[:, 3:].norm(dim=1).max())}
-        _write_cameras(workdir / "cameras.json", out / "cameras.json", prob.full_cams.updated(delta.detach()))
-    write_json(out / "result.json", result)
-    return mark_done(workdir, "optimize", key, {"iters": cfg.optim.iters, "final_loss": result["final_loss"],
-                                                "mean_iou": result["mean_iou_all_views"], "used_depth": prob.use_depth})
+        moved = prob.full_cams.updated(delta.detach())
+        write_cameras(workdir / REFINED_CAMERAS, dc.Camera(prob.posed_K, moved.R.double(), moved.t.double(), moved.size),
+                      prob.names, source=f"{prob.poses_source}+refined")
+    else:
+        (workdir / REFINED_CAMERAS).unlink(missing_ok=True)  # from an earlier run with refine_cameras
+    write_result(workdir, code, Similarity.of(sim), **result)
+    return {"iters": cfg.optim.iters, "final_loss": result["final_loss"], "mean_iou": result["mean_iou_all_views"],
+            "used_depth": prob.use_depth}
+
+
+def run(cfg, workdir: Path, progress=None) -> StageResult:
+    """Reads ``cameras.json``, ``observe/``, ``init.json`` and (photometric term, previews)
+    ``frames/``; writes ``optim/ckpt.pt`` (resumable), ``optim/log.csv`` (one row a step),
+    ``optim/previews/``, ``optim/result.json`` (the code, ``sim3`` and the fit's figures) and,
+    with ``refine_cameras``, ``optim/cameras.json``."""
+    workdir = Path(workdir)
+    key = settings_hash(cfg.optim, cfg.prior_ref, cfg.seed, (workdir / "init.json").read_text())
+    return cached(workdir, NAME, key, ["optim/result.json"], lambda: _optimize(cfg, workdir, key, progress))

@@ -50,7 +50,7 @@ def fit(field, spec: dc.DecoderSpec, cfg: FitConfig, progress=None) -> tuple[dc.
     surf = surface_points(field, 200_000, gen)
     opt = torch.optim.Adam(dec.parameters(), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, cfg.iters, eta_min=cfg.lr * 0.05)
-    use_bf16 = cfg.bf16 and dc.decoder.bf16_supported("cpu")
+    use_bf16 = cfg.bf16 and dc.bf16_supported("cpu")
     n_uni = int(cfg.batch * cfg.uniform_frac)
     n_near = (cfg.batch - n_uni) // 2
     t0 = time.perf_counter()

@@ -1,0 +1,143 @@
+"""The reconstruction config (``dist-recon``) as typed dataclasses, and Hydra composition.
+
+``ReconConfig`` is registered in Hydra's ConfigStore as ``recon_schema``; ``configs/recon.yaml``
+builds on it, so a misspelt key (``optim.itres=5``) or a wrong type fails before any stage
+runs, naming the key. The ``prior`` group is the training schema (``pipeline.priors.config``):
+a reconstruction reads only its ``name``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Optional
+
+import dist_core as dc
+from hydra.core.config_store import ConfigStore
+from omegaconf import MISSING, DictConfig
+
+from . import CONFIG_DIR
+from .priors.config import PriorConfig
+
+
+@dataclass
+class TracerSection:
+    """Which sphere tracer a stage renders with: a dist_core preset (naive, parallel,
+    dynamic, aggressive, dist, dist100, fast, reference) and the gradient scheme where
+    gradients are taken (dist: DIST's practical one; implicit: the exact surface-point one)."""
+
+    preset: str = "fast"
+    gradient: str = "implicit"
+
+    def build(self) -> dc.TracerConfig:
+        return dc.TracerConfig.preset(self.preset, gradient=self.gradient)
+
+
+@dataclass
+class IngestConfig:
+    stride: int = 1
+    max_frames: int = 40  # thinned evenly to at most this many
+    max_side: int = 320  # longer image side after resizing
+    blur_reject: bool = True
+    blur_ratio: float = 0.3  # drop frames whose sharpness is below this fraction of the median
+
+
+@dataclass
+class PosesConfig:
+    min_frames: int = 5
+    exhaustive_max: int = 40  # exhaustive matching up to this many frames, sequential above
+    overlap: int = 10  # sequential matching window
+    focal_prior: float = 1.2  # focal = this * longer side when no intrinsics are given
+    threads: int = 1  # COLMAP threads (extraction, matching, mapping); 1 with the seed: repeatable poses
+
+
+@dataclass
+class ObserveConfig:
+    depth_keep: str = "dense"  # dense | "<p>%" | <points per frame>
+
+
+@dataclass
+class AlignConfig:
+    headings: int = 16  # 22.5 degree steps, then
+    refine_rounds: int = 3  # halvings of the step around the best (2.8 degrees)
+    views: int = 8
+    image_side: int = 64
+    hull_resolution: int = 64
+    tracer: TracerSection = field(default_factory=TracerSection)
+
+
+@dataclass
+class OptimConfig:
+    iters: int = 150
+    views_per_step: int = 4
+    rays_per_view: int = 2048  # pixels of the full frames per view and step; 0: whole images at image_side
+    boundary_frac: float = 0.5  # of those, drawn from a band around the mask outline
+    image_side: int = 64  # whole-image mode, the final IoU and the previews
+    lr_code: float = 0.01
+    lr_sim: float = 0.003  # chair 10000, true cameras: 0.001 left 0.016 of translation error (z), 0.003 0.005
+    lr_final: float = 0.1  # cosine decay of both rates to this fraction at the last step
+    code_warmup: int = 0  # steps over which the code's rate ramps up from 0 (docs/reconstruction.md)
+    w_sil: float = 1.0
+    w_miss: float = 1.0  # weight of missed mask pixels against false hits in the silhouette loss
+    w_depth: float = 1.0
+    w_photo: float = 0.0  # photometric warp to the nearest view (colour L1); 0: off
+    w_code: float = 0.01
+    refine_cameras: bool = False  # per-camera pose updates (COLMAP's noise); optim/cameras.json
+    lr_cam: float = 1.0e-4
+    w_cam: float = 1.0
+    tracer: TracerSection = field(default_factory=TracerSection)
+    start_candidates: int = 0  # >0: start from the best of the mean code and this many training codes
+    restarts: int = 0
+    restart_iters: int = 10
+    restart_sigma: float = 0.05
+    ckpt_every: int = 10
+    keep_best: bool = True  # fall back to the best validated state when the last one's IoU on
+    keep_best_margin: float = 0.02  # val_views is lower by more than this
+    val_views: int = 8
+    val_every: int = 30  # steps between those validations (8 whole views: ~1.3 steps' time each)
+    preview_every: int = 50
+
+
+@dataclass
+class ExportConfig:
+    resolution: int = 128
+    overlays: int = 6
+    tracer: TracerSection = field(default_factory=TracerSection)
+
+
+@dataclass
+class EvaluateConfig:
+    n_points: int = 30000
+
+
+@dataclass
+class ReconConfig:
+    prior: PriorConfig = field(default_factory=PriorConfig)
+    input: str = MISSING  # the VIDEO_DIR (given positionally)
+    workdir: str = MISSING
+    prior_dir: Optional[str] = None  # a prior folder in DeepSDF's layout; overrides prior=<name>
+    seed: int = 0
+    force: list[str] = field(default_factory=list)  # stages to rerun even when done
+    only: Optional[str] = None  # run this one stage (its inputs must exist)
+    ingest: IngestConfig = field(default_factory=IngestConfig)
+    poses: PosesConfig = field(default_factory=PosesConfig)
+    observe: ObserveConfig = field(default_factory=ObserveConfig)
+    align: AlignConfig = field(default_factory=AlignConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    export: ExportConfig = field(default_factory=ExportConfig)
+    evaluate: EvaluateConfig = field(default_factory=EvaluateConfig)
+
+    @property
+    def prior_ref(self) -> str:
+        """The prior this run uses: ``prior_dir`` if set, else ``prior.name``."""
+        return str(self.prior_dir) if self.prior_dir else str(self.prior.name)
+
+
+ConfigStore.instance().store(name="recon_schema", node=ReconConfig)
+
+
+def compose(config_name: str, overrides: list[str] | None = None) -> DictConfig:
+    """The config a Hydra app of ours (``recon``, ``train``, ``sim``) builds from these
+    overrides, outside the app (tests, scripts, experiments)."""
+    from hydra import compose as hydra_compose, initialize_config_dir
+
+    with initialize_config_dir(config_dir=str(CONFIG_DIR), version_base=None):
+        return hydra_compose(config_name=config_name, overrides=list(overrides or []))

@@ -1,0 +1,88 @@
+"""The stage contract: what every reconstruction stage is and how it is skipped.
+
+A stage is a module with ``NAME``, ``KEY_FIGURE`` (the summary entry the CLI's table shows),
+optionally ``RESUME_FILES`` (what ``force`` deletes so that it starts over instead of
+resuming), and ``run(cfg, workdir, progress=None) -> StageResult``. It reads the files the
+stages before it wrote (through ``pipeline.formats``) and writes its own; :func:`cached`
+records ``<stage>.done.json`` with the hash of everything its outputs depend on, so a rerun
+with the same inputs and settings skips it (hloc style) and ``force`` reruns it.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Callable
+
+from omegaconf import DictConfig, OmegaConf
+
+from ..formats import read_json, write_json
+
+
+@dataclass
+class StageResult:
+    """What a stage did: its summary (also in ``<stage>.done.json`` and the report), whether
+    it ran (False: its outputs were there for the same key) and its seconds this time."""
+
+    name: str
+    summary: dict
+    ran: bool
+    seconds: float
+
+
+def settings_hash(*parts: Any) -> str:
+    """Stable hash of config sections (dataclasses, DictConfig, dicts, strings)."""
+    def plain(p):
+        if isinstance(p, DictConfig):
+            return OmegaConf.to_container(p, resolve=True)
+        if dataclasses.is_dataclass(p) and not isinstance(p, type):
+            return dataclasses.asdict(p)
+        return p
+
+    norm = [plain(p) for p in parts]
+    return hashlib.sha1(json.dumps(norm, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+def marker(workdir: Path, name: str) -> Path:
+    return Path(workdir) / f"{name}.done.json"
+
+
+def reset(workdir: Path, stage) -> None:
+    """Forget that ``stage`` ran, and what it would resume from."""
+    marker(workdir, stage.NAME).unlink(missing_ok=True)
+    for f in getattr(stage, "RESUME_FILES", ()):
+        (Path(workdir) / f).unlink(missing_ok=True)
+
+
+def done_summary(workdir: Path, name: str) -> dict | None:
+    """The summary a finished stage recorded (without its key), or None."""
+    f = marker(workdir, name)
+    if not f.exists():
+        return None
+    return {k: v for k, v in read_json(f).items() if k != "key"}
+
+
+def done_key(workdir: Path, name: str) -> str:
+    """The key a finished stage recorded: what a later stage's own key builds on."""
+    return str(read_json(marker(workdir, name)).get("key"))
+
+
+def cached(workdir: Path, name: str, key: str, outputs: list[str], compute: Callable[[], dict]) -> StageResult:
+    """Skip when ``<name>.done.json`` holds ``key`` and every path of ``outputs`` (relative to
+    the work dir) exists; else ``compute()`` (which writes the outputs and returns the
+    summary) and record it with ``key``."""
+    workdir = Path(workdir)
+    f = marker(workdir, name)
+    if f.exists() and all((workdir / o).exists() for o in outputs):
+        doc = read_json(f)
+        if doc.get("key") == key:
+            return StageResult(name, {k: v for k, v in doc.items() if k != "key"}, False, 0.0)
+    workdir.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    summary = compute()
+    seconds = time.perf_counter() - t0
+    write_json(f, {"key": key, **summary, "seconds": round(seconds, 2)})
+    return StageResult(name, {**summary, "seconds": round(seconds, 2)}, True, seconds)

@@ -1,0 +1,95 @@
+"""Stage ``observe``: masks and depth, checked against the frames and normalised.
+
+Masks: PNG, nonzero = object. Depth: 16-bit PNG in millimetres (0 = missing) or ``.npy`` in
+metres (0 or NaN = missing). Both are matched to frames by file stem, must cover every frame
+and have the frames' source size, and are resampled (nearest) to the ingested size. Optional
+sparsification for experiments (``cfg.observe.depth_keep``: ``dense``, ``"10%"`` or a point
+count per frame, as in DIST's sparse-depth table).
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from ..errors import InputError
+from ..formats import (CAMERAS, read_cameras, read_depth, read_frame_index, read_mask, write_observations)
+from .contract import StageResult, cached, settings_hash
+
+NAME = "observe"
+KEY_FIGURE = "mask_fraction"
+
+
+def _files(folder: Path, suffixes) -> dict[str, Path]:
+    return {p.stem: p for p in sorted(folder.iterdir()) if p.suffix.lower() in suffixes} if folder.is_dir() else {}
+
+
+def _match(files: dict[str, Path], frames: list[dict], folder: Path) -> list[Path]:
+    """The file of every frame, by stem (videos: the frame index, zero-padded or not)."""
+    out = []
+    for f in frames:
+        p = files.get(f["name"]) or files.get(str(f["index"]))
+        if p is None:
+            raise InputError(folder, f"{len(files)} files for {len(frames)} frames: none for frame {f['name']!r}")
+        out.append(p)
+    return out
+
+
+def _resized(a: np.ndarray, path: Path, what: str, size_src, size) -> np.ndarray:
+    """``a`` [H, W] at the frames' source or ingested size -> the ingested size (nearest)."""
+    if (a.shape[1], a.shape[0]) not in (tuple(size_src), tuple(size)):
+        raise InputError(path, f"{what} is {a.shape[1]}x{a.shape[0]}, frames are {size_src[0]}x{size_src[1]}")
+    return cv2.resize(a, tuple(size), interpolation=cv2.INTER_NEAREST)
+
+
+def sparsify(depth: np.ndarray, keep, seed: int) -> np.ndarray:
+    """Keep a fraction ("10%") or a number of the valid pixels of each frame [N, H, W]."""
+    if keep in (None, "dense"):
+        return depth
+    rng = np.random.default_rng(seed)
+    out = np.zeros_like(depth)
+    for i, d in enumerate(depth):
+        idx = np.flatnonzero(d > 0)
+        n = round(len(idx) * float(str(keep).rstrip("%")) / 100) if str(keep).endswith("%") else min(int(keep), len(idx))
+        sel = rng.choice(idx, size=n, replace=False)
+        out[i].flat[sel] = d.flat[sel]
+    return out
+
+
+def _observe(cfg, frames: list[dict], mfiles, dfiles, size_src, size, workdir: Path) -> dict:
+    src = Path(cfg.input)
+    if not (mfiles or dfiles):
+        raise InputError(src, "no masks/ and no depth/: nothing to fit the shape to (the photometric "
+                              "warp alone is not implemented yet)")
+    summary = {"masks": bool(mfiles), "depth": bool(dfiles)}
+    masks = depth = None
+    if mfiles:
+        masks = np.stack([_resized(read_mask(p).astype(np.uint8), p, "mask", size_src, size) > 0
+                          for p in _match(mfiles, frames, src / "masks")])
+        summary["mask_fraction"] = round(float(masks.mean()), 4)
+    if dfiles:
+        depth = np.stack([_resized(read_depth(p), p, "depth", size_src, size)
+                          for p in _match(dfiles, frames, src / "depth")])
+        depth = sparsify(depth, cfg.observe.depth_keep, cfg.seed)
+        summary["depth_pixels"] = int((depth > 0).sum())
+    write_observations(workdir, masks, depth)
+    return summary
+
+
+def run(cfg, workdir: Path, progress=None) -> StageResult:
+    """Reads ``frames.json``, ``cameras.json`` (the posed frames, in order) and the input's
+    ``masks/`` and ``depth/``; writes ``observe/masks.npy`` [N, H, W] bool and
+    ``observe/depth.npy`` [N, H, W] float32 metres at the ingested size."""
+    workdir = Path(workdir)
+    src = Path(cfg.input)
+    index = read_frame_index(workdir)
+    names = read_cameras(workdir / CAMERAS).names
+    by_name = {f["name"]: f for f in index.frames}
+    frames = [by_name[n] for n in names]
+    mfiles = _files(src / "masks", (".png", ".jpg"))
+    dfiles = _files(src / "depth", (".png", ".npy"))
+    key = settings_hash(cfg.observe, names, index.size, {k: p.stat().st_mtime_ns for k, p in {**mfiles, **dfiles}.items()})
+    outputs = (["observe/masks.npy"] if mfiles else []) + (["observe/depth.npy"] if dfiles else [])
+    return cached(workdir, NAME, key, outputs,
+                  lambda: _observe(cfg, frames, mfiles, dfiles, index.source_size, index.size, workdir))

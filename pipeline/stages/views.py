@@ -1,0 +1,37 @@
+"""What several stages do with views: pick them, score them, and draw on them."""
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import torch
+
+import dist_core as dc
+
+
+def spread(n: int, k: int) -> np.ndarray:
+    """``k`` indices spread evenly over ``range(n)`` (all of them when ``k >= n``): the views
+    a stage looks at, the same ones every time."""
+    return np.linspace(0, n - 1, min(n, k)).round().astype(int)
+
+
+def masks_at(masks: np.ndarray, size: tuple[int, int]) -> torch.Tensor:
+    """Masks [N, H, W] -> bool tensor [N, *size]: a pixel is object where most of its area is."""
+    m = torch.tensor(masks, dtype=torch.float32)[:, None]
+    return torch.nn.functional.interpolate(m, size=tuple(size), mode="area")[:, 0] > 0.5
+
+
+def silhouettes(field, cams: dc.Camera, cfg: dc.TracerConfig) -> torch.Tensor:
+    """The rendered silhouettes [B, H, W] bool (the march's hits; no gradient)."""
+    with torch.no_grad():
+        return dc.render(field, cams, cfg, silhouette=False, normals=False).hit
+
+
+def overlay(frame: np.ndarray, hit: np.ndarray, mask: np.ndarray | None) -> np.ndarray:
+    """``frame`` [H, W, 3] BGR with the rendered silhouette ``hit`` [H, W] tinted green and the
+    observed ``mask``'s outline in red."""
+    out = frame.copy()
+    out[hit] = (0.45 * out[hit] + 0.55 * np.array([60, 200, 60])).astype(np.uint8)
+    if mask is not None:
+        edge = cv2.morphologyEx(mask.astype(np.uint8), cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 0
+        out[edge] = (0, 0, 255)
+    return out
