@@ -25,19 +25,21 @@ file and exit code 2; finished stages stay on disk.
 """
 from __future__ import annotations
 
+import re
 import sys
 import warnings
 from pathlib import Path
 
 import hydra
 import torch
+from hydra.errors import HydraException
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 from rich.markup import escape
 from rich.table import Table
 
 from . import CONFIG_DIR
-from .config import ReconConfig
+from .config import ReconConfig, compose
 from .console import Bars, console, error, say
 from .errors import InputError
 from .stages import REGISTRY, reconstruct
@@ -74,6 +76,7 @@ def run(cfg: ReconConfig) -> None:
 def _app(cfg: DictConfig) -> None:
     try:
         recon: ReconConfig = OmegaConf.to_object(cfg)
+        recon.check()
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)
             run(recon)
@@ -82,6 +85,31 @@ def _app(cfg: DictConfig) -> None:
         sys.exit(2)
     except OmegaConfBaseException as e:  # a value the schema accepts but cannot convert
         error("dist-recon", str(e).splitlines()[0])
+        sys.exit(2)
+
+
+_NOISE = ("To append", "full_key", "reference_type", "object_type", "Set the environment", "Config search path",
+          "provider=", "Available options")
+
+
+def config_error(e: Exception) -> str:
+    """Hydra's and OmegaConf's multi-line config errors as one line naming the key."""
+    msg = "\n".join(str(x) for x in (e, e.__cause__) if x is not None)
+    if (m := re.search(r"Could not find 'prior/([^']*)'", msg)):
+        known = sorted(p.stem for p in (CONFIG_DIR / "prior").glob("*.yaml"))
+        return f"prior={m.group(1)}: unknown prior (one of: {', '.join(known)}; or prior_dir=<a folder with specs.json>)"
+    lines = [ln.strip() for ln in msg.splitlines() if ln.strip() and not ln.strip().startswith(_NOISE)
+             and not ln.startswith("\t")]
+    return " ".join(lines[:2])
+
+
+def check_config(overrides: list[str]) -> None:
+    """Compose the config once before Hydra runs, so that a misspelt key, a wrong type or an
+    unknown group option is one line and exit code 2 instead of Hydra's report."""
+    try:
+        compose("recon", [o for o in overrides if not o.startswith(("hydra.", "hydra/", "-"))])
+    except (HydraException, OmegaConfBaseException) as e:
+        error("dist-recon", config_error(e))
         sys.exit(2)
 
 
@@ -96,6 +124,7 @@ def main() -> None:
             error("dist-recon", f"{video_dir}: no such directory")
             sys.exit(2)
         argv = [f"input={video_dir.resolve()}"] + argv[1:]
+    check_config(argv)
     # Rendering work per call is small; extra intra-op threads only spin against other processes.
     torch.set_num_threads(1)
     sys.argv = [sys.argv[0]] + argv

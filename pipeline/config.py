@@ -7,6 +7,7 @@ a reconstruction reads only its ``name``.
 """
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass, field
 from typing import Optional
 
@@ -15,6 +16,7 @@ from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig
 
 from . import CONFIG_DIR
+from .errors import InputError
 from .priors.config import PriorConfig
 
 
@@ -124,6 +126,30 @@ class ReconConfig:
     optim: OptimConfig = field(default_factory=OptimConfig)
     export: ExportConfig = field(default_factory=ExportConfig)
     evaluate: EvaluateConfig = field(default_factory=EvaluateConfig)
+
+    def check(self) -> None:
+        """Values the types allow but nothing can run with: an InputError naming the key."""
+        for key, lo in (("ingest.stride", 1), ("ingest.max_frames", 0), ("ingest.max_side", 0),
+                        ("poses.min_frames", 1), ("align.headings", 1), ("align.views", 1), ("align.image_side", 8),
+                        ("optim.iters", 0), ("optim.views_per_step", 1), ("optim.rays_per_view", 0),
+                        ("optim.image_side", 8), ("optim.ckpt_every", 1), ("optim.val_views", 1), ("optim.val_every", 1),
+                        ("optim.preview_every", 1), ("export.resolution", 8), ("export.overlays", 0),
+                        ("evaluate.n_points", 1)):
+            section, name = key.split(".")
+            if getattr(getattr(self, section), name) < lo:
+                raise InputError(key, f"must be at least {lo}, got {getattr(getattr(self, section), name)}")
+        for key in ("align.tracer", "optim.tracer", "export.tracer"):
+            t = getattr(getattr(self, key.split(".")[0]), "tracer")
+            try:
+                t.build()
+            except ValueError as e:
+                raise InputError(key, str(e)) from None
+            if t.gradient not in ("dist", "implicit"):
+                raise InputError(f"{key}.gradient", f"must be dist or implicit, got {t.gradient!r}")
+        keep = str(self.observe.depth_keep)
+        if not (keep == "dense" or re.fullmatch(r"\d+(\.\d+)?%", keep) and 0 < float(keep[:-1]) <= 100
+                or keep.isdigit() and int(keep) > 0):
+            raise InputError("observe.depth_keep", f"must be dense, a share such as 10% or a point count, got {keep!r}")
 
     @property
     def prior_ref(self) -> str:

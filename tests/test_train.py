@@ -17,6 +17,7 @@ import dist_core as dc
 from pipeline import CONFIG_DIR
 from pipeline.priors import evaluate as prior_eval, samples as sdf_samples
 from pipeline.priors.config import EvalConfig, compose
+from pipeline.priors.fit import reconstruct
 from pipeline.priors.train import train
 
 TINY = [
@@ -107,7 +108,7 @@ def test_reconstruction_lowers_the_loss(trained):
     cfg = compose([*TINY, "out=x"]).prior.samples
     shape_samples = sorted((root / "cache" / "car").glob("car-00001-*.npz"))[0]
     pos, neg = sdf_samples.load(shape_samples)
-    code, losses = prior_eval.reconstruct(dec, pos, neg, EvalConfig(iters=60, samples_per_iter=2000))
+    code, losses = reconstruct(dec, pos, neg, EvalConfig(iters=60, samples_per_iter=2000))
     assert code.shape == (8,) and cfg.n == 3000
     assert np.mean(losses[-5:]) < np.mean(losses[:5])
 

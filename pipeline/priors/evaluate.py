@@ -39,39 +39,7 @@ from . import samples as sdf_samples
 from .config import EvalConfig, TrainApp
 from .load import decoder_mesh
 from .shapes.sources import missing_folders, resolve_sources
-from .train import clamped_l1, use_bf16
-
-
-def reconstruct(dec: dc.Decoder, pos: np.ndarray, neg: np.ndarray, cfg: EvalConfig,
-                clamp: float = 0.1, seed: int = 0) -> tuple[torch.Tensor, list[float]]:
-    """DeepSDF's code fit to SDF samples (pos [P, 4], neg [N, 4] rows x, y, z, sdf):
-    (code [L], loss of every iteration). The decoder stays fixed, in eval mode."""
-    gen = torch.Generator().manual_seed(seed)
-    dec.eval()
-    for prm in dec.parameters():
-        prm.requires_grad_(False)
-    pos_t, neg_t = torch.from_numpy(pos), torch.from_numpy(neg)
-    code = (torch.randn(dec.code_size, generator=gen) * cfg.code_init_std).requires_grad_(True)
-    opt = torch.optim.Adam([code], lr=cfg.lr)
-    field = dec.bind(code)
-    half = cfg.samples_per_iter // 2
-    bf16 = use_bf16(cfg.bf16)
-    losses = []
-    for it in range(cfg.iters):
-        if it == cfg.iters // 2:
-            opt.param_groups[0]["lr"] = cfg.lr * 0.1
-        parts = [t[torch.randint(len(t), (half,), generator=gen)] for t in (pos_t, neg_t) if len(t)]
-        rows = torch.cat(parts)
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16 and it < cfg.iters - cfg.fp32_iters):
-            pred = field(rows[:, :3]).float()
-        loss = clamped_l1(pred, rows[:, 3], clamp) + cfg.code_reg * code.pow(2).mean()
-        opt.zero_grad(set_to_none=True)
-        loss.backward()
-        opt.step()
-        losses.append(loss.item())
-    for prm in dec.parameters():
-        prm.requires_grad_(True)
-    return code.detach(), losses
+from .fit import reconstruct
 
 
 def shade(verts: np.ndarray, faces: np.ndarray, size: int = 160) -> np.ndarray:

@@ -49,6 +49,7 @@ import dist_core as dc
 
 from . import samples as sdf_samples
 from .config import PriorConfig, TrainApp, TrainingConfig
+from .fit import clamped_l1, use_bf16
 from .shapes.sources import resolve_sources
 
 LOG_COLUMNS = ["epoch", "loss", "sdf_loss", "reg_loss", "lr_decoder", "lr_codes",
@@ -58,17 +59,6 @@ LOG_COLUMNS = ["epoch", "loss", "sdf_loss", "reg_loss", "lr_decoder", "lr_codes"
 # -- training ---------------------------------------------------------------------------------
 
 Progress = Callable[..., None]  # progress(label, completed, total, note="")
-
-
-def use_bf16(mode: str) -> bool:
-    mode = str(mode).lower()
-    if mode in ("auto",):
-        return dc.bf16_supported("cpu")
-    if mode in ("on", "true"):
-        return True
-    if mode in ("off", "false"):
-        return False
-    raise ValueError(f"bf16 must be auto, on or off, got {mode!r}")
 
 
 def _lrs(t: TrainingConfig, epoch: int) -> tuple[float, float]:
@@ -87,17 +77,6 @@ def _batch(pos: list[torch.Tensor], neg: list[torch.Tensor], scenes: torch.Tenso
             src = part if len(part) else (pos[s] if len(pos[s]) else neg[s])
             rows.append(src[torch.randint(len(src), (half,), generator=gen)])
     return torch.cat(rows), scenes.repeat_interleave(2 * half)
-
-
-def clamped_l1(pred: torch.Tensor, target: torch.Tensor, clamp: float) -> torch.Tensor:
-    """DeepSDF's loss, mean |clamp(pred) - clamp(target)| over pred, target [P].
-
-    The value is DeepSDF's; the prediction's clamp passes the gradient straight through,
-    because a plain clamp has none where the prediction is outside the band and the target
-    inside it, and a fresh small decoder can start with every output there (the tiny
-    preset's sit at ~0.16) and never move."""
-    p = pred + (pred.clamp(-clamp, clamp) - pred).detach()
-    return (p - target.clamp(-clamp, clamp)).abs().mean()
 
 
 def _specs_extras(p: PriorConfig) -> dict:

@@ -10,11 +10,11 @@ from pathlib import Path
 
 from dist_core import Camera, export_mesh
 
-from ..formats import Similarity, write_cameras, write_depth, write_image, write_mask, write_similarity
+from ..formats import CAMERAS, Similarity, write_cameras, write_depth, write_image, write_mask, write_similarity
 
 # Everything the simulator may write: cleared before a run so that no file from an earlier
 # run with other effects survives (a depth-only scene must leave no images/).
-OUTPUTS = ("images", "masks", "depth", "cameras.json", "meta.json", "gt", "video.mp4")
+OUTPUTS = ("images", "masks", "depth", CAMERAS, "meta.json", "gt", "video.mp4")
 
 
 def clear_outputs(out: Path) -> None:
@@ -31,7 +31,7 @@ def write_gt(out: Path, mesh, cams: Camera, names: list[str]) -> None:
     gt.mkdir(parents=True, exist_ok=True)
     export_mesh(gt / "mesh_canonical.ply", mesh.canonical, mesh.faces)
     write_similarity(gt / "sim3.json", Similarity(mesh.scale, mesh.R, mesh.t))
-    write_cameras(gt / "cameras.json", cams, names)
+    write_cameras(gt / CAMERAS, cams, names)
 
 
 def write_frames(seq, image_format: str) -> dict[str, int]:

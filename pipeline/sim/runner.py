@@ -14,7 +14,7 @@ from omegaconf import OmegaConf
 from . import trajectories
 from .config import SimConfig, sim_config
 from .effects import REGISTRY, effect_rng, plan
-from ..formats import write_cameras, write_json
+from ..formats import CAMERAS, write_cameras, write_json
 from .io import clear_outputs, write_frames, write_gt
 from .raycast import RayCaster, place
 from .shapes import shape_mesh
@@ -92,7 +92,7 @@ def _write(seq: Sequence) -> dict:
     mode = seq.scene.cameras
     if mode != "hidden":
         cams = seq.written_cameras if mode == "given" else seq.cameras
-        write_cameras(seq.out / "cameras.json", cams, names if mode == "given" else None)
+        write_cameras(seq.out / CAMERAS, cams, names if mode == "given" else None)
     write_gt(seq.out, seq.mesh, seq.cameras, names)
     if seq.video is not None:
         counts["video"] = seq.video.name

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import time
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +19,7 @@ import trimesh
 
 import dist_core as dc
 
-from ..formats import read_cameras, read_run_log, read_similarity, stage_cameras, write_report
+from ..formats import CAMERAS, read_cameras, read_run_log, read_similarity, stage_cameras, write_report
 from .contract import StageResult, done_summary
 
 NAME = "evaluate"
@@ -45,7 +46,7 @@ def _centres(cams: dc.Camera, names: list[str]) -> dict[str, np.ndarray]:
 def chamfer_vs_gt(workdir: Path, gt: Path, n_points: int, seed: int) -> dict:
     est_world = trimesh.load(workdir / "mesh.ply", force="mesh")
     est = _centres(*stage_cameras(workdir, refined=True))
-    true_cams = read_cameras(gt / "cameras.json")
+    true_cams = read_cameras(gt / CAMERAS)
     true = _centres(true_cams.camera(), true_cams.names)
     common = sorted(set(est) & set(true))
     A = np.array([est[n] for n in common])
@@ -83,6 +84,7 @@ def run(cfg, workdir: Path, progress=None) -> StageResult:
     the input's ``gt/``; writes ``report.json`` and ``report.md``."""
     from . import REGISTRY  # the stages before this one, in order
 
+    t0 = time.perf_counter()
     workdir = Path(workdir)
     gt = Path(cfg.input) / "gt"
     metrics = chamfer_vs_gt(workdir, gt, cfg.evaluate.n_points, cfg.seed) if (gt / "mesh_canonical.ply").exists() \
@@ -105,7 +107,7 @@ def run(cfg, workdir: Path, progress=None) -> StageResult:
         "mesh": str(workdir / "mesh.ply"),
     }
     write_report(workdir, report, _markdown(cfg, report, metrics))
-    return StageResult(NAME, {"chamfer_x1000": report["chamfer_x1000"]}, True, 0.0)
+    return StageResult(NAME, {"chamfer_x1000": report["chamfer_x1000"]}, True, time.perf_counter() - t0)
 
 
 def _fmt(v):

@@ -44,7 +44,7 @@ from ..formats import (CAMERAS, REFINED_CAMERAS, Fit, Similarity, read_cameras, 
                        write_cameras, write_result)
 from ..priors.load import load_prior
 from .contract import StageResult, cached, settings_hash
-from .views import masks_at, overlay, silhouettes, spread
+from .views import masks_at, overlay, spread
 
 NAME = "optimize"
 KEY_FIGURE = "mean_iou"
@@ -240,7 +240,7 @@ def view_overlaps(prob: "Problem", code, sim, delta, views, chunk: int = 8) -> t
     with torch.no_grad():
         wf = prob.field(code, sim)
         for c in torch.as_tensor(views).split(chunk):
-            hit = silhouettes(wf, prob.views(prob.cams, c, delta), wf.bounded(prob.rcfg)).flatten(1)
+            hit = prob.render(wf, prob.views(prob.cams, c, delta), silhouette=False, normals=False).hit.flatten(1)
             m = prob.masks[c].flatten(1)
             inter.append((hit & m).sum(1))
             union.append((hit | m).sum(1))

@@ -1,0 +1,67 @@
+"""Fitting a DeepSDF code to SDF samples, and the loss that trains and fits priors.
+
+``reconstruct`` is DeepSDF's reconstruction protocol (Park et al. 2019): the decoder fixed,
+one code fitted by Adam to samples of a shape's signed distance.
+"""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+import dist_core as dc
+
+from .config import EvalConfig
+
+
+def use_bf16(mode: str) -> bool:
+    mode = str(mode).lower()
+    if mode in ("auto",):
+        return dc.bf16_supported("cpu")
+    if mode in ("on", "true"):
+        return True
+    if mode in ("off", "false"):
+        return False
+    raise ValueError(f"bf16 must be auto, on or off, got {mode!r}")
+
+
+def clamped_l1(pred: torch.Tensor, target: torch.Tensor, clamp: float) -> torch.Tensor:
+    """DeepSDF's loss, mean |clamp(pred) - clamp(target)| over pred, target [P].
+
+    The value is DeepSDF's; the prediction's clamp passes the gradient straight through,
+    because a plain clamp has none where the prediction is outside the band and the target
+    inside it, and a fresh small decoder can start with every output there (the tiny
+    preset's sit at ~0.16) and never move."""
+    p = pred + (pred.clamp(-clamp, clamp) - pred).detach()
+    return (p - target.clamp(-clamp, clamp)).abs().mean()
+
+
+def reconstruct(dec: dc.Decoder, pos: np.ndarray, neg: np.ndarray, cfg: EvalConfig,
+                clamp: float = 0.1, seed: int = 0) -> tuple[torch.Tensor, list[float]]:
+    """DeepSDF's code fit to SDF samples (pos [P, 4], neg [N, 4] rows x, y, z, sdf):
+    (code [L], loss of every iteration). The decoder stays fixed, in eval mode."""
+    gen = torch.Generator().manual_seed(seed)
+    dec.eval()
+    for prm in dec.parameters():
+        prm.requires_grad_(False)
+    pos_t, neg_t = torch.from_numpy(pos), torch.from_numpy(neg)
+    code = (torch.randn(dec.code_size, generator=gen) * cfg.code_init_std).requires_grad_(True)
+    opt = torch.optim.Adam([code], lr=cfg.lr)
+    field = dec.bind(code)
+    half = cfg.samples_per_iter // 2
+    bf16 = use_bf16(cfg.bf16)
+    losses = []
+    for it in range(cfg.iters):
+        if it == cfg.iters // 2:
+            opt.param_groups[0]["lr"] = cfg.lr * 0.1
+        parts = [t[torch.randint(len(t), (half,), generator=gen)] for t in (pos_t, neg_t) if len(t)]
+        rows = torch.cat(parts)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16 and it < cfg.iters - cfg.fp32_iters):
+            pred = field(rows[:, :3]).float()
+        loss = clamped_l1(pred, rows[:, 3], clamp) + cfg.code_reg * code.pow(2).mean()
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    for prm in dec.parameters():
+        prm.requires_grad_(True)
+    return code.detach(), losses

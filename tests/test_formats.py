@@ -1,0 +1,115 @@
+"""pipeline.formats: every file crossing a stage boundary round-trips, and bad files are one
+InputError naming the file."""
+import json
+
+import numpy as np
+import pytest
+import torch
+
+import dist_core as dc
+from pipeline import formats
+from pipeline.errors import InputError
+
+
+def _cams(B=3, shared=True):
+    eyes = [[2.0 * np.cos(a), 0.5, 2.0 * np.sin(a)] for a in np.linspace(0, 2, B)]
+    cams = dc.Camera.look_at(eyes, [0, 0, 0], [0, 1, 0], (100.0, 101.0, 40.0, 30.0), (60, 80)).to(dtype=torch.float64)
+    if not shared:
+        cams.K[1, 0] = 120.0
+    return cams
+
+
+@pytest.mark.parametrize("shared", [True, False])
+def test_cameras_round_trip(tmp_path, shared):
+    cams = _cams(shared=shared)
+    names = ["a", "b", "c"]
+    formats.write_cameras(tmp_path / "cameras.json", cams, names, source="given")
+    doc = json.loads((tmp_path / "cameras.json").read_text())
+    assert ("K" in doc["frames"][1]) == (not shared)  # a frame's own K only where it differs
+    cf = formats.read_cameras(tmp_path / "cameras.json")
+    assert cf.names == names and cf.source == "given" and (cf.width, cf.height) == (80, 60)
+    back = cf.camera()
+    for a, b in ((back.K, cams.K), (back.R, cams.R), (back.t, cams.t)):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+
+
+def test_intrinsics_only(tmp_path):
+    formats.write_cameras(tmp_path / "c.json", _cams(), None)
+    cf = formats.read_cameras(tmp_path / "c.json")
+    assert not cf.posed and cf.K.tolist() == [100.0, 101.0, 40.0, 30.0]
+    (tmp_path / formats.CAMERAS).write_text((tmp_path / "c.json").read_text())
+    with pytest.raises(InputError, match="has no poses"):
+        formats.stage_cameras(tmp_path)
+
+
+def _bad(tmp_path, edit):
+    formats.write_cameras(tmp_path / "cameras.json", _cams(), ["a", "b", "c"])
+    doc = json.loads((tmp_path / "cameras.json").read_text())
+    edit(doc)
+    (tmp_path / "cameras.json").write_text(json.dumps(doc))
+    with pytest.raises(InputError) as e:
+        formats.read_cameras(tmp_path / "cameras.json", known={"a", "b", "c"})
+    msg = str(e.value)
+    assert str(tmp_path / "cameras.json") in msg and "\n" not in msg
+    return msg
+
+
+def test_bad_cameras_are_one_line_errors(tmp_path):
+    assert "K" in _bad(tmp_path, lambda d: d.update(K="abc"))
+    assert "R of frame b" in _bad(tmp_path, lambda d: d["frames"][1].update(R=[[1, 0], [0, 1, 0], [0, 0, 1]]))
+    assert "not a rotation" in _bad(tmp_path, lambda d: d["frames"][0].update(R=np.diag([1.0, 1.0, -1.0]).tolist()))
+    assert "fx, fy must be positive" in _bad(tmp_path, lambda d: d["frames"][2].update(K=[-100, 100, 40, 30]))
+    assert "'zz'" in _bad(tmp_path, lambda d: d["frames"][0].update(name="zz"))
+    assert "twice" in _bad(tmp_path, lambda d: d["frames"][1].update(name="a"))
+    assert "positive" in _bad(tmp_path, lambda d: d.update(width=0))
+    (tmp_path / "cameras.json").write_text("{not json")
+    with pytest.raises(InputError, match="malformed JSON"):
+        formats.read_cameras(tmp_path / "cameras.json")
+
+
+def test_refined_cameras_win_where_optimize_wrote_them(tmp_path):
+    cams = _cams()
+    formats.write_cameras(tmp_path / formats.CAMERAS, cams, ["a", "b", "c"])
+    moved = dc.Camera(cams.K, cams.R, cams.t + 0.01, cams.size)
+    assert torch.equal(formats.stage_cameras(tmp_path, refined=True)[0].t, cams.t)  # none refined yet
+    formats.write_cameras(tmp_path / formats.REFINED_CAMERAS, moved, ["a", "b", "c"])
+    assert torch.equal(formats.stage_cameras(tmp_path, refined=True)[0].t, moved.t)
+    assert torch.equal(formats.stage_cameras(tmp_path)[0].t, cams.t)  # optimize starts from the unrefined
+
+
+def test_similarity_and_fit_round_trip(tmp_path):
+    R = dc.so3_exp(torch.tensor([0.1, -0.4, 0.2], dtype=torch.float64)).numpy()
+    sim = formats.Similarity(1.7, R, np.array([0.1, 0.2, -0.3]))
+    formats.write_similarity(tmp_path / "sim3.json", sim)
+    back = formats.read_similarity(tmp_path / "sim3.json")
+    assert back.scale == 1.7 and np.array_equal(back.R, R) and np.array_equal(back.t, sim.t)
+    s3 = back.sim3()
+    x = torch.randn(5, 3)
+    np.testing.assert_allclose(s3.apply(x).numpy(), (1.7 * x.double().numpy() @ R.T + sim.t), atol=1e-5)
+    code = torch.randn(8)
+    formats.write_init(tmp_path, code, sim, best_iou=0.5)
+    fit = formats.read_init(tmp_path)
+    assert torch.equal(fit.code, code) and fit.doc["best_iou"] == 0.5 and fit.sim.scale == 1.7
+    doc = json.loads((tmp_path / "init.json").read_text())
+    doc["sim3"]["scale"] = -1
+    (tmp_path / "init.json").write_text(json.dumps(doc))
+    with pytest.raises(InputError, match="scale must be positive"):
+        formats.read_init(tmp_path)
+
+
+def test_masks_and_depth_round_trip(tmp_path):
+    m = np.zeros((6, 9), bool)
+    m[2:4, 3:7] = True
+    formats.write_mask(tmp_path / "m.png", m)
+    assert np.array_equal(formats.read_mask(tmp_path / "m.png"), m)
+    d = np.where(m, 1.2345, 0.0).astype(np.float32)
+    formats.write_depth(tmp_path / "d.png", d)
+    np.testing.assert_allclose(formats.read_depth(tmp_path / "d.png"), d, atol=5e-4)  # millimetres
+    formats.write_depth(tmp_path / "d.npy", d)
+    assert np.array_equal(formats.read_depth(tmp_path / "d.npy"), d)
+    np.save(tmp_path / "bad.npy", -d)
+    with pytest.raises(InputError, match="negative depth"):
+        formats.read_depth(tmp_path / "bad.npy")
+    formats.write_observations(tmp_path, m[None], None)
+    masks, depth = formats.read_observations(tmp_path)
+    assert np.array_equal(masks, m[None]) and depth is None
