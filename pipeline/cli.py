@@ -64,6 +64,9 @@ def run(cfg: ReconConfig) -> None:
     for r in results:
         table.add_row(r.name, f"{r.seconds:.1f}" if r.ran else "done before", _figure(r.name, r.summary))
     console.print(table)
+    for r in results:
+        for w in r.summary.get("warnings", []):
+            console.print(f"warning: {escape(w)}", style="yellow", soft_wrap=True, highlight=False)
     if results and results[-1].name == "evaluate":
         cd = results[-1].summary["chamfer_x1000"]
         workdir = Path(cfg.workdir)
@@ -113,19 +116,31 @@ def check_config(overrides: list[str]) -> None:
         sys.exit(2)
 
 
+def hydra_quote(value: str) -> str:
+    """``value`` as a quoted Hydra override value, so that any legal path works (spaces,
+    non-ASCII, ``, = ' [ ${``): Hydra unescapes backslashes only before a quote or the end."""
+    value = re.sub(r"(\\*)'", lambda m: m.group(1) * 2 + "\\'", value)
+    value = re.sub(r"(\\+)$", lambda m: m.group(1) * 2, value)
+    return "'" + value.replace("${", "\\${") + "'"
+
+
 def main() -> None:
     argv = sys.argv[1:]
     if not argv or argv[0] in ("-h", "--help"):
         print(__doc__)
         sys.exit(0 if argv else 2)
-    if "=" not in argv[0] and not argv[0].startswith("-"):
+    if not argv[0].startswith("-") and ("=" not in argv[0] or Path(argv[0]).is_dir()):  # a folder may hold "="
         video_dir = Path(argv[0])
         if not video_dir.is_dir():
             error("dist-recon", f"{video_dir}: no such directory")
             sys.exit(2)
-        argv = [f"input={video_dir.resolve()}"] + argv[1:]
+        argv = [f"input={hydra_quote(str(video_dir.resolve()))}"] + argv[1:]
     check_config(argv)
     # Rendering work per call is small; extra intra-op threads only spin against other processes.
     torch.set_num_threads(1)
     sys.argv = [sys.argv[0]] + argv
-    _app()
+    try:
+        _app()
+    except KeyboardInterrupt:
+        error("dist-recon", "interrupted; finished stages are kept, and a rerun resumes")
+        sys.exit(130)

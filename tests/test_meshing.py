@@ -101,7 +101,12 @@ def test_grid_points_match_sampling():
         return p.norm(dim=1) - 0.5
 
     marching_cubes(rec, resolution=9, bounds=(-0.5, 1.5), skip_empty=False, chunk=100)
-    pts = torch.cat(seen).double().numpy()
+    # Each call of at most 100 points is padded to a multiple of 64 with copies of its last point.
+    assert [len(p) for p in seen] == [128] * 7 + [64]
+    real = [100] * 7 + [29]
+    for p, n in zip(seen, real):
+        assert (p[n:] == p[n - 1]).all()
+    pts = torch.cat([p[:n] for p, n in zip(seen, real)]).double().numpy()
     g = grid_points(9, (-0.5, 1.5)).reshape(-1, 3)
     np.testing.assert_allclose(pts, g, atol=1e-7)
     assert g[0, 0] == -0.5 and abs(g[-1, 0] - 1.5) < 1e-12
@@ -119,11 +124,11 @@ CASES = {
 
 
 @pytest.mark.parametrize("name", list(CASES))
-@pytest.mark.parametrize("block", [1, 4])
-def test_skip_empty_identical_to_dense(name, block):
+@pytest.mark.parametrize("chunk", [65536, 777])
+def test_skip_empty_identical_to_dense(name, chunk):
     fn, res = CASES[name]
     v0, f0, s0 = marching_cubes(fn, resolution=res, skip_empty=False, return_stats=True)
-    v1, f1, s1 = marching_cubes(fn, resolution=res, skip_empty=True, block=block, return_stats=True)
+    v1, f1, s1 = marching_cubes(fn, resolution=res, skip_empty=True, chunk=chunk, return_stats=True)
     assert len(f0) > 0
     assert np.array_equal(v0, v1)
     assert np.array_equal(f0, f1)

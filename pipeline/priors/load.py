@@ -30,7 +30,12 @@ def prior_path(name: str) -> Path:
 
 def load_prior(ref: str) -> dc.Decoder:
     """The fixed prior ``ref`` (a name or a folder): only codes and poses are fitted to it."""
-    dec = dc.Decoder.load(prior_path(ref))
+    path = prior_path(ref)
+    try:
+        dec = dc.Decoder.load(path)
+    except Exception as e:  # torch and json raise many kinds for a damaged or foreign checkpoint
+        first = (str(e).splitlines() or [type(e).__name__])[0][:160]
+        raise InputError(path, f"not a readable prior in DeepSDF's layout ({type(e).__name__}: {first})") from None
     dec.eval()
     for p in dec.parameters():
         p.requires_grad_(False)

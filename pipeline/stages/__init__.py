@@ -26,7 +26,12 @@ def reconstruct(cfg, progress_for: Callable[[str], Callable] | None = None) -> l
     bad = [s for s in [*cfg.force, *([cfg.only] if cfg.only else [])] if s not in NAMES]
     if bad:
         raise InputError("force/only", f"unknown stage {bad[0]!r}; stages: {', '.join(NAMES)}")
-    workdir.mkdir(parents=True, exist_ok=True)
+    if workdir.exists() and not workdir.is_dir():
+        raise InputError(workdir, "is a file, not a folder (give another workdir=)")
+    try:
+        workdir.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise InputError(workdir, f"cannot be made ({e.strerror})") from None
     log = {"started": time.strftime("%Y-%m-%dT%H:%M:%S"), "stages": {}}
     results = []
     for stage in REGISTRY:

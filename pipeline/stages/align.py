@@ -23,9 +23,10 @@ import torch
 import dist_core as dc
 
 from ..errors import InputError
-from ..formats import CAMERAS, Similarity, read_observations, stage_cameras, write_init
+from ..formats import CAMERAS, Similarity, stage_cameras, write_init
 from ..priors.load import load_prior
-from .contract import StageResult, cached, done_key, settings_hash
+from .contract import StageResult, cached, done_key, input_text, settings_hash
+from .observe import observations
 from .views import masks_at, silhouettes, spread
 
 NAME = "align"
@@ -115,7 +116,7 @@ def _normalisation(hull: np.ndarray, voxel: np.ndarray, R: np.ndarray) -> tuple[
 
 def _align(cfg, workdir: Path) -> dict:
     cams, names = stage_cameras(workdir)
-    masks, _ = read_observations(workdir)
+    masks, _ = observations(workdir)
     if masks is None:
         raise InputError(cfg.input, "no masks/: the alignment needs object masks")
     hull, voxel = visual_hull(cams, masks, cfg.align.hull_resolution)
@@ -160,5 +161,5 @@ def run(cfg, workdir: Path, progress=None) -> StageResult:
     similarity (``sim3``), the start code (the prior's mean, 0), the up direction, the visual
     hull's size and every heading hypothesis with its silhouette IoU."""
     workdir = Path(workdir)
-    key = settings_hash(cfg.align, cfg.prior_ref, (workdir / CAMERAS).read_text(), done_key(workdir, "observe"))
+    key = settings_hash(cfg.align, cfg.prior_ref, input_text(workdir, CAMERAS, "poses"), done_key(workdir, "observe"))
     return cached(workdir, NAME, key, ["init.json"], lambda: _align(cfg, workdir))

@@ -19,6 +19,7 @@ from typing import Any, Callable
 
 from omegaconf import DictConfig, OmegaConf
 
+from ..errors import InputError
 from ..formats import read_json, write_json
 
 
@@ -57,32 +58,56 @@ def reset(workdir: Path, stage) -> None:
         (Path(workdir) / f).unlink(missing_ok=True)
 
 
+def _marker_doc(workdir: Path, name: str) -> dict | None:
+    """A stage's done marker, or None where there is none or it is damaged (a kill while the
+    file was written before writes were atomic, or an edit): the stage then runs again."""
+    try:
+        return read_json(marker(workdir, name))
+    except InputError:
+        return None
+
+
 def done_summary(workdir: Path, name: str) -> dict | None:
     """The summary a finished stage recorded (without its key), or None."""
-    f = marker(workdir, name)
-    if not f.exists():
-        return None
-    return {k: v for k, v in read_json(f).items() if k != "key"}
+    doc = _marker_doc(workdir, name)
+    return None if doc is None else {k: v for k, v in doc.items() if k != "key"}
 
 
 def done_key(workdir: Path, name: str) -> str:
     """The key a finished stage recorded: what a later stage's own key builds on."""
-    return str(read_json(marker(workdir, name)).get("key"))
+    doc = _marker_doc(workdir, name)
+    if doc is None or "key" not in doc:
+        raise InputError(Path(workdir), f"stage {name} has not finished here (run the stages in order: "
+                                        f"drop only=, or run only={name} first)")
+    return str(doc["key"])
 
 
-def cached(workdir: Path, name: str, key: str, outputs: list[str], compute: Callable[[], dict]) -> StageResult:
-    """Skip when ``<name>.done.json`` holds ``key`` and every path of ``outputs`` (relative to
-    the work dir) exists; else ``compute()`` (which writes the outputs and returns the
-    summary) and record it with ``key``."""
+def input_text(workdir: Path, rel: str, made_by: str) -> str:
+    """The text of an earlier stage's output (for a key): an InputError, not a traceback,
+    when that stage has not run here."""
+    try:
+        return (Path(workdir) / rel).read_text()
+    except FileNotFoundError:
+        raise InputError(Path(workdir) / rel, f"missing: stage {made_by} has not run here (drop only=, or run "
+                                              f"only={made_by} first)") from None
+
+
+def cached(workdir: Path, name: str, key: str, outputs: list[str], compute: Callable[[], dict],
+           intact: Callable[[], bool] | None = None) -> StageResult:
+    """Skip when ``<name>.done.json`` holds ``key``, every path of ``outputs`` (relative to the
+    work dir) exists and ``intact()`` (the stage's own check of its outputs) holds; else
+    ``compute()`` (which writes the outputs and returns the summary; an entry ``warnings``,
+    a list of lines, is shown to the user) and record it with ``key``."""
     workdir = Path(workdir)
-    f = marker(workdir, name)
-    if f.exists() and all((workdir / o).exists() for o in outputs):
-        doc = read_json(f)
-        if doc.get("key") == key:
-            return StageResult(name, {k: v for k, v in doc.items() if k != "key"}, False, 0.0)
+    if workdir.exists() and not workdir.is_dir():
+        raise InputError(workdir, "is a file, not a folder (give another workdir=)")
+    doc = _marker_doc(workdir, name)
+    if doc is not None and doc.get("key") == key and all((workdir / o).exists() for o in outputs) \
+            and (intact is None or intact()):
+        return StageResult(name, {k: v for k, v in doc.items() if k != "key"}, False, 0.0)
     workdir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     summary = compute()
     seconds = time.perf_counter() - t0
-    write_json(f, {"key": key, **summary, "seconds": round(seconds, 2)})
+    write_json(marker(workdir, name), {"key": key, **summary, "seconds": round(seconds, 2)})
     return StageResult(name, {**summary, "seconds": round(seconds, 2)}, True, seconds)

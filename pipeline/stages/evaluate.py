@@ -19,6 +19,7 @@ import trimesh
 
 import dist_core as dc
 
+from ..errors import InputError
 from ..formats import CAMERAS, read_cameras, read_run_log, read_similarity, stage_cameras, write_report
 from .contract import StageResult, done_summary
 
@@ -49,6 +50,9 @@ def chamfer_vs_gt(workdir: Path, gt: Path, n_points: int, seed: int) -> dict:
     true_cams = read_cameras(gt / CAMERAS)
     true = _centres(true_cams.camera(), true_cams.names)
     common = sorted(set(est) & set(true))
+    if len(common) < 3:  # a similarity needs three camera centres
+        raise InputError(gt / CAMERAS, f"names {len(common)} of the {len(est)} reconstructed frames; "
+                                       f"at least 3 are needed to compare with the truth")
     A = np.array([est[n] for n in common])
     B = np.array([true[n] for n in common])
     s, R, t = umeyama(A, B)

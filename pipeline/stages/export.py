@@ -15,9 +15,10 @@ import torch
 
 import dist_core as dc
 
-from ..formats import read_frame, read_observations, read_result, stage_cameras
+from ..formats import read_frame, read_result, stage_cameras
 from ..priors.load import decoder_mesh, load_prior
 from .contract import StageResult, cached, done_key, settings_hash
+from .observe import observations
 from .views import overlay, silhouettes, spread
 
 NAME = "export"
@@ -33,7 +34,7 @@ def _export(cfg, workdir: Path) -> dict:
         world = sim.apply(torch.tensor(verts, dtype=torch.float32)).numpy()
     dc.export_mesh(workdir / "mesh.ply", world, faces)
     cams, names = stage_cameras(workdir, refined=True, dtype=torch.float32)
-    masks, _ = read_observations(workdir)
+    masks, _ = observations(workdir)
     sel = spread(cams.B, cfg.export.overlays)
     wf = dc.SimilarityField(dec.bind(fit.code), sim)
     rcfg = wf.bounded(cfg.export.tracer.build())

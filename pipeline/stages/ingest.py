@@ -14,12 +14,13 @@ import numpy as np
 
 from ..console import native_output_to
 from ..errors import InputError
-from ..formats import FrameIndex, image_files, read_image, write_frames
+from ..formats import FrameIndex, image_files, read_frame_index, read_image, write_frames
 from .contract import StageResult, cached, settings_hash
 
 NAME = "ingest"
 KEY_FIGURE = "frames"
 VIDEO_EXT = (".mp4", ".mov", ".avi", ".mkv")
+MIN_SIDE = 16  # pixels: smaller frames have nothing to match or fit
 
 
 def find_source(video_dir: Path) -> tuple[str, list[Path]]:
@@ -32,6 +33,11 @@ def find_source(video_dir: Path) -> tuple[str, list[Path]]:
         files = image_files(img_dir)
         if not files:
             raise InputError(img_dir, "no .png or .jpg frames")
+        stems = {}
+        for f in files:
+            if f.stem in stems:  # masks, depth and poses name frames by stem: one would be lost
+                raise InputError(img_dir, f"two frames named {f.stem!r}: {stems[f.stem].name} and {f.name}")
+            stems[f.stem] = f
         return "images", files
     videos = sorted(p for p in video_dir.iterdir() if p.suffix.lower() in VIDEO_EXT)
     if not videos:
@@ -73,7 +79,7 @@ def _ingest(cfg, workdir: Path, kind: str, files: list[Path]) -> dict:
     if len(sizes) > 1:
         first = frames[0][2].shape[:2]
         odd = next(f for f in frames if f[2].shape[:2] != first)
-        raise InputError(Path(cfg.input) / (odd[1] if kind == "images" else ""),
+        raise InputError(Path(cfg.input) / ("images/" + odd[1] if kind == "images" else files[0].name),
                          f"frames of mixed sizes: {odd[2].shape[1]}x{odd[2].shape[0]} vs {first[1]}x{first[0]}")
     keep = list(range(0, len(frames), max(1, int(c.stride))))
     sharp = {i: sharpness(frames[i][2]) for i in keep}
@@ -89,6 +95,10 @@ def _ingest(cfg, workdir: Path, kind: str, files: list[Path]) -> dict:
     H, W = frames[0][2].shape[:2]
     scale = min(1.0, c.max_side / max(H, W)) if c.max_side else 1.0
     size = (round(W * scale), round(H * scale))
+    if min(size) < MIN_SIDE:
+        raise InputError(Path(cfg.input) / "images" / frames[0][1] if kind == "images" else files[0],
+                         f"frames of {W}x{H} are {size[0]}x{size[1]} after resizing (ingest.max_side={c.max_side}); "
+                         f"both sides must be at least {MIN_SIDE} pixels")
     images, records = {}, []
     for i in keep:
         name, source, img = frames[i]
@@ -99,10 +109,20 @@ def _ingest(cfg, workdir: Path, kind: str, files: list[Path]) -> dict:
     return {"frames": len(records), "rejected_blurry": len(rejected), "size": [size[0], size[1]]}
 
 
+def frames_intact(workdir: Path) -> bool:
+    """Every frame frames.json names is on disk (a deleted one means ingest runs again)."""
+    try:
+        names = read_frame_index(workdir).names
+    except InputError:
+        return False
+    return all((workdir / "frames" / f"{n}.png").exists() for n in names)
+
+
 def run(cfg, workdir: Path, progress=None) -> StageResult:
     """Reads the input's video or ``images/``; writes ``frames/<name>.png`` and ``frames.json``
     (the kept frames, their size, the resize scale, the blurry frames rejected)."""
     workdir = Path(workdir)
     kind, files = find_source(Path(cfg.input))
     key = settings_hash(cfg.ingest, [str(f) for f in files], [f.stat().st_mtime_ns for f in files])
-    return cached(workdir, NAME, key, ["frames.json"], lambda: _ingest(cfg, workdir, kind, files))
+    return cached(workdir, NAME, key, ["frames.json"], lambda: _ingest(cfg, workdir, kind, files),
+                  intact=lambda: frames_intact(workdir))

@@ -14,8 +14,9 @@ import cv2
 import numpy as np
 
 from ..errors import InputError
-from ..formats import (CAMERAS, read_cameras, read_depth, read_frame_index, read_mask, write_observations)
-from .contract import StageResult, cached, settings_hash
+from ..formats import (CAMERAS, read_cameras, read_depth, read_frame_index, read_mask, read_observations,
+                       write_observations)
+from .contract import StageResult, cached, done_summary, settings_hash
 
 NAME = "observe"
 KEY_FIGURE = "mask_fraction"
@@ -43,6 +44,15 @@ def _resized(a: np.ndarray, path: Path, what: str, size_src, size) -> np.ndarray
     return cv2.resize(a, tuple(size), interpolation=cv2.INTER_NEAREST)
 
 
+def _mask(path: Path, size_src, size) -> np.ndarray:
+    """The mask of one frame at the ingested size; one all object or all background says
+    nothing about the shape (a mask saved inverted or blank) and is refused."""
+    m = _resized(read_mask(path).astype(np.uint8), path, "mask", size_src, size) > 0
+    if m.all() or not m.any():
+        raise InputError(path, f"mask is {'all object' if m.all() else 'empty'} (nonzero = object, 0 = background)")
+    return m
+
+
 def sparsify(depth: np.ndarray, keep, seed: int) -> np.ndarray:
     """Keep a fraction ("10%") or a number of the valid pixels of each frame [N, H, W]."""
     if keep in (None, "dense"):
@@ -65,8 +75,7 @@ def _observe(cfg, frames: list[dict], mfiles, dfiles, size_src, size, workdir: P
     summary = {"masks": bool(mfiles), "depth": bool(dfiles)}
     masks = depth = None
     if mfiles:
-        masks = np.stack([_resized(read_mask(p).astype(np.uint8), p, "mask", size_src, size) > 0
-                          for p in _match(mfiles, frames, src / "masks")])
+        masks = np.stack([_mask(p, size_src, size) for p in _match(mfiles, frames, src / "masks")])
         summary["mask_fraction"] = round(float(masks.mean()), 4)
     if dfiles:
         depth = np.stack([_resized(read_depth(p), p, "depth", size_src, size)
@@ -93,3 +102,16 @@ def run(cfg, workdir: Path, progress=None) -> StageResult:
     outputs = (["observe/masks.npy"] if mfiles else []) + (["observe/depth.npy"] if dfiles else [])
     return cached(workdir, NAME, key, outputs,
                   lambda: _observe(cfg, frames, mfiles, dfiles, index.source_size, index.size, workdir))
+
+
+def observations(workdir: Path) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """(masks [N, H, W] bool, depth [N, H, W] metres), each None where the input had none;
+    an InputError where observe wrote one that is gone since."""
+    summary = done_summary(workdir, NAME)
+    if summary is None:
+        raise InputError(Path(workdir), "stage observe has not finished here (drop only=, or run only=observe first)")
+    masks, depth = read_observations(workdir)
+    for what, got in (("masks", masks), ("depth", depth)):
+        if summary.get(what) and got is None:
+            raise InputError(Path(workdir) / "observe" / f"{what}.npy", "missing (rerun with force=[observe])")
+    return masks, depth

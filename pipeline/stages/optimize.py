@@ -40,10 +40,11 @@ import torch
 import dist_core as dc
 from dist_core import losses
 
-from ..formats import (CAMERAS, REFINED_CAMERAS, Fit, Similarity, read_cameras, read_frame, read_init, read_observations,
+from ..formats import (CAMERAS, REFINED_CAMERAS, Fit, Similarity, read_cameras, read_frame, read_init,
                        write_cameras, write_result)
 from ..priors.load import load_prior
-from .contract import StageResult, cached, settings_hash
+from .contract import StageResult, cached, input_text, settings_hash
+from .observe import observations
 from .views import masks_at, overlay, spread
 
 NAME = "optimize"
@@ -63,7 +64,8 @@ def pixel_uv(pix: torch.Tensor, width: int) -> torch.Tensor:
     return torch.stack([pix % width, pix // width], -1).double() + 0.5
 
 
-RESUME_FILES = ("optim/ckpt.pt",)  # what force=[optimize] deletes so that it starts over
+CKPT, CKPT_PREV = "optim/ckpt.pt", "optim/ckpt.prev.pt"  # the last checkpoint and the one before
+RESUME_FILES = (CKPT, CKPT_PREV)  # what force=[optimize] deletes so that it starts over
 CKPT_LAYOUT = 5  # bumped when the checkpoint's content changes (5: the start code's choice)
 
 
@@ -75,7 +77,7 @@ class Problem:
         posed = read_cameras(workdir / CAMERAS)
         cams, self.names, self.poses_source = posed.camera(torch.float32), posed.names, posed.source
         self.posed_K = torch.tensor(posed.Ks, dtype=torch.float64)  # exact, for the refined cameras' file
-        masks, depth = read_observations(workdir)
+        masks, depth = observations(workdir)
         factor = cfg.optim.image_side / max(cams.size)
         self.full_cams, self.cams = cams, cams.scaled(factor)
         size = self.cams.size
@@ -266,10 +268,36 @@ def _snapshot(prob: "Problem", code, sim, delta, it: int) -> dict | None:
     return {"it": it, "val_iou": _val_iou(prob, code, sim, delta), **_state(code, sim, delta)}
 
 
-def _save(path: Path, state: dict) -> None:
+def _save(workdir: Path, state: dict) -> None:
+    """The new checkpoint, written whole before it replaces the last, which is kept as the
+    one before: a file damaged later (a full disk, a copy cut short) still leaves one."""
+    path, prev = workdir / CKPT, workdir / CKPT_PREV
     tmp = path.with_suffix(".tmp")
     torch.save(state, tmp)
-    tmp.replace(path)  # atomic: a kill never leaves half a checkpoint
+    if path.exists():
+        path.replace(prev)
+    tmp.replace(path)
+
+
+def _load_checkpoint(workdir: Path, key: str) -> tuple[dict | None, list[str]]:
+    """The newest readable checkpoint of this run's settings, or None (start over), and what
+    the user should hear about damaged ones."""
+    notes = []
+    for rel in (CKPT, CKPT_PREV):
+        path = workdir / rel
+        if not path.exists():
+            continue
+        try:
+            ckpt = torch.load(path, weights_only=False)
+        except Exception as e:  # torch raises many kinds for a truncated or foreign file
+            notes.append(f"optimize: {path} is damaged ({type(e).__name__}); not resumed from it")
+            continue
+        if isinstance(ckpt, dict) and ckpt.get("key") == key and ckpt.get("layout") == CKPT_LAYOUT:
+            if notes:
+                notes.append(f"optimize: resumed from {path} (step {ckpt['it']})")
+            return ckpt, notes
+        return None, notes  # other settings or an older layout: start over
+    return None, notes
 
 
 def _preview(prob: Problem, code, sim, workdir: Path, out: Path, view: int = 0) -> None:
@@ -340,10 +368,7 @@ def _optimize(cfg, workdir: Path, key: str, progress) -> dict:
     (out / "previews").mkdir(parents=True, exist_ok=True)
     prob = Problem(cfg, workdir)
     init = read_init(workdir)
-    ckpt_path = out / "ckpt.pt"
-    ckpt = torch.load(ckpt_path, weights_only=False) if ckpt_path.exists() else None
-    if ckpt is not None and (ckpt["key"] != key or ckpt.get("layout") != CKPT_LAYOUT):
-        ckpt = None  # settings or the checkpoint's layout changed: start over
+    ckpt, notes = _load_checkpoint(workdir, key)
     t0 = time.perf_counter()
     if ckpt is None:
         rng = np.random.default_rng(cfg.seed)
@@ -384,7 +409,7 @@ def _optimize(cfg, workdir: Path, key: str, progress) -> dict:
                 if now["val_iou"] >= best["val_iou"]:
                     best = now
         if (it + 1) % cfg.optim.ckpt_every == 0 or last:
-            _save(ckpt_path, {"key": key, "layout": CKPT_LAYOUT, "it": it + 1, "state": _state(code, sim, delta),
+            _save(workdir, {"key": key, "layout": CKPT_LAYOUT, "it": it + 1, "state": _state(code, sim, delta),
                               "best": best, "opt": opt.state_dict(), "rng": rng.bit_generator.state, "rows": rows,
                               "restart_scores": restart_scores, "start": start,
                               "elapsed": elapsed + time.perf_counter() - t0})
@@ -420,7 +445,7 @@ def _optimize(cfg, workdir: Path, key: str, progress) -> dict:
         (workdir / REFINED_CAMERAS).unlink(missing_ok=True)  # from an earlier run with refine_cameras
     write_result(workdir, code, Similarity.of(sim), **result)
     return {"iters": cfg.optim.iters, "final_loss": result["final_loss"], "mean_iou": result["mean_iou_all_views"],
-            "used_depth": prob.use_depth}
+            "used_depth": prob.use_depth, "warnings": notes}
 
 
 def run(cfg, workdir: Path, progress=None) -> StageResult:
@@ -429,5 +454,5 @@ def run(cfg, workdir: Path, progress=None) -> StageResult:
     ``optim/previews/``, ``optim/result.json`` (the code, ``sim3`` and the fit's figures) and,
     with ``refine_cameras``, ``optim/cameras.json``."""
     workdir = Path(workdir)
-    key = settings_hash(cfg.optim, cfg.prior_ref, cfg.seed, (workdir / "init.json").read_text())
+    key = settings_hash(cfg.optim, cfg.prior_ref, cfg.seed, input_text(workdir, "init.json", "align"))
     return cached(workdir, NAME, key, ["optim/result.json"], lambda: _optimize(cfg, workdir, key, progress))

@@ -10,7 +10,6 @@ length was unknown. COLMAP's own log goes to ``colmap/colmap.log``.
 """
 from __future__ import annotations
 
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -21,16 +20,19 @@ import dist_core as dc
 from ..console import native_output_to
 from ..errors import InputError
 from ..formats import CAMERAS, finite_array, read_cameras, read_frame_index, read_json, write_cameras
-from .contract import StageResult, cached, settings_hash
+from .contract import StageResult, cached, input_text, settings_hash
 
 NAME = "poses"
 KEY_FIGURE = "frames_used"
 
 
-def from_cameras_json(path: Path, known: set[str], scale: float):
+def from_cameras_json(path: Path, known: set[str], scale: float, source_size: list[int]):
     """Per-frame (K, R, t) from a cameras.json with poses, or intrinsics only (None poses).
-    ``known``: every input frame's name; frames thinned out by ingest may be named."""
+    ``known``: every input frame's name; frames thinned out by ingest may be named. Its
+    width and height must be the input frames' ``source_size`` [W, H]: K refers to them."""
     cf = read_cameras(path, known)
+    if [cf.width, cf.height] != list(source_size):
+        raise InputError(path, f"is for {cf.width}x{cf.height} images, the frames are {source_size[0]}x{source_size[1]}")
     if not cf.posed:
         return cf.K * scale, None
     return cf.K * scale, {n: (cf.Ks[i] * scale, cf.R[i], cf.t[i]) for i, n in enumerate(cf.names)}
@@ -120,7 +122,7 @@ def _poses(cfg, workdir: Path, index, known: set[str]) -> dict:
     src, names, scale = Path(cfg.input), index.names, index.scale
     K_known, poses, pts, source = None, None, None, None
     if (src / CAMERAS).exists():
-        K_known, poses = from_cameras_json(src / CAMERAS, known, scale)
+        K_known, poses = from_cameras_json(src / CAMERAS, known, scale, index.source_size)
         source = "given" if poses else None
     if poses is None:
         model = next((d for d in (src / "sparse" / "0", src / "sparse") if (d / "images.bin").exists()
@@ -136,8 +138,6 @@ def _poses(cfg, workdir: Path, index, known: set[str]) -> dict:
             source = "colmap"
     used = [n for n in names if n in poses]
     dropped = [n for n in names if n not in poses]
-    if dropped:
-        warnings.warn(f"poses: {len(dropped)} of {len(names)} frames have no pose and are dropped: {dropped[:5]}")
     if len(used) < cfg.poses.min_frames:
         where = workdir / "colmap" if source == "colmap" else src
         raise InputError(where, f"only {len(used)} of {len(names)} frames have poses ({source}); "
@@ -146,8 +146,10 @@ def _poses(cfg, workdir: Path, index, known: set[str]) -> dict:
     write_cameras(workdir / CAMERAS, dc.Camera(f64(0), f64(1), f64(2), (index.height, index.width)), used, source)
     if pts is not None:
         np.save(workdir / "points3D.npy", pts)
+    warn = [f"poses: {len(dropped)} of {len(names)} frames have no pose and are left out: "
+            f"{', '.join(dropped[:8])}{' ...' if len(dropped) > 8 else ''}"] if dropped else []
     return {"poses_source": source, "frames_used": len(used), "dropped": dropped,
-            "points3D": 0 if pts is None else len(pts)}
+            "points3D": 0 if pts is None else len(pts), "warnings": warn}
 
 
 def run(cfg, workdir: Path, progress=None) -> StageResult:
@@ -159,6 +161,6 @@ def run(cfg, workdir: Path, progress=None) -> StageResult:
     index = read_frame_index(workdir)
     src = Path(cfg.input)
     inputs = [p for p in (src / CAMERAS, src / "transforms.json") if p.exists()]
-    key = settings_hash(cfg.poses, read_json(workdir / "frames.json"), [p.read_text() for p in inputs])
+    key = settings_hash(cfg.poses, input_text(workdir, "frames.json", "ingest"), [p.read_text() for p in inputs])
     known = set(index.input_names)
     return cached(workdir, NAME, key, [CAMERAS], lambda: _poses(cfg, workdir, index, known))
