@@ -44,7 +44,9 @@ from .console import Bars, console, error, say
 from .errors import InputError
 from .stages import REGISTRY, reconstruct
 
-OmegaConf.register_new_resolver("basename", lambda p: Path(str(p)).resolve().name, replace=True)
+# The default work dir outputs/<input folder name>; Hydra re-reads its run dir as a config
+# value, so a "$" there would start an interpolation.
+OmegaConf.register_new_resolver("basename", lambda p: Path(str(p)).resolve().name.replace("$", "_"), replace=True)
 KEY_FIGURES = {s.NAME: s.KEY_FIGURE for s in REGISTRY}
 
 
