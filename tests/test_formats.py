@@ -113,3 +113,16 @@ def test_masks_and_depth_round_trip(tmp_path):
     formats.write_observations(tmp_path, m[None], None)
     masks, depth = formats.read_observations(tmp_path)
     assert np.array_equal(masks, m[None]) and depth is None
+
+
+def test_jpeg_masks_are_thresholded_at_half_range(tmp_path):
+    """JPEG noise makes black background near the object grey; > 0 would grow the mask."""
+    import cv2
+
+    m = np.zeros((120, 160), np.uint8)
+    m[30:90, 40:110] = 255
+    cv2.imwrite(str(tmp_path / "m.jpg"), m, [cv2.IMWRITE_JPEG_QUALITY, 75])
+    raw = cv2.imread(str(tmp_path / "m.jpg"), cv2.IMREAD_UNCHANGED)
+    assert (raw > 0).sum() > 1.02 * (m > 0).sum()  # the noise this guards against
+    got = formats.read_mask(tmp_path / "m.jpg")
+    assert abs(int(got.sum()) - int((m > 0).sum())) <= 0.01 * (m > 0).sum()

@@ -74,6 +74,9 @@ def test_nothing_refers_outside_the_repository():
     ("optim.tracer.preset=bogus", "unknown tracer preset 'bogus'"),
     ("optim.ckpt_every=0", "optim.ckpt_every"),
     ("observe.depth_keep=200%", "observe.depth_keep"),
+    ("observe.depth_keep=abc", "observe.depth_keep"),
+    ("optim.iters=-5", "optim.iters: must be at least 0"),
+    ("ingest.max_frames=-1", "ingest.max_frames"),
 ])
 def test_config_mistakes_are_one_line_and_exit_code_2(tmp_path, override, needle):
     r = subprocess.run([str(BIN / "dist-recon"), str(ROOT / "examples" / "demo"), override,

@@ -150,6 +150,39 @@ def test_skip_empty_nonzero_level_and_lipschitz_and_chunking():
     assert s["queries"] < 48**3
 
 
+@pytest.mark.parametrize("dtype", ["float32", "bfloat16"])
+def test_skip_empty_identical_to_dense_on_a_decoder(dtype):
+    """A fitted DeepSDF decoder (and its bf16 marching copy, as the export stage meshes it):
+    the sparse mesh is the dense one, array for array, at a fraction of the queries."""
+    import dist_core as dc
+    from test_renderer import _fitted_small_decoder
+
+    if dtype == "bfloat16" and not dc.bf16_supported():
+        pytest.skip("no fast bf16 on this CPU")
+    dec, code = _fitted_small_decoder()
+    field = dec.bind(code).for_marching(getattr(torch, dtype))
+    v0, f0 = marching_cubes(field, resolution=72, skip_empty=False)
+    v1, f1, s = marching_cubes(field, resolution=72, lipschitz=2.0, chunk=5000, return_stats=True)
+    assert len(f0) > 1000
+    assert np.array_equal(v0, v1) and np.array_equal(f0, f1)
+    assert s["queries"] < 0.2 * 72**3
+
+
+def test_skipped_points_have_the_dense_sign():
+    """Every grid point the sparse pass did not evaluate has a proven value of the dense sign."""
+    from dist_core import meshing
+
+    fn = CASES["union_of_boxes"][0]
+    R = 57
+    lo, v = -1.0, voxel(R)
+    ev = meshing._Evaluator(fn, R, lo, v, 4096, torch.device("cpu"), torch.float32)
+    stats = meshing._new_stats(R)
+    vol = meshing._sparse_volume(ev, 0.0, 1.0, stats)
+    dense = fn(torch.from_numpy(grid_points(R).reshape(-1, 3)).float()).numpy().reshape(R, R, R)
+    assert stats["queries"] < 0.5 * R**3
+    assert np.array_equal(np.sign(vol), np.sign(dense))
+
+
 @pytest.mark.parametrize("skip", [False, True])
 def test_no_surface_gives_empty_mesh(skip):
     for fn in (lambda p: p.norm(dim=1) + 1.0, lambda p: -p.norm(dim=1) - 1.0,
