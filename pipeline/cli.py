@@ -20,6 +20,7 @@ Common overrides: prior=chair (or prior_dir=<folder>)  optim.iters=200  optim.tr
   optim.start_candidates=24 (start from the best training code)  optim.w_miss=2
   optim.code_warmup=30 (the code's rate ramps up while the similarity settles)
   optim.refine_cameras=true (per-camera pose updates; export and evaluate use them)
+  threads=2 (torch threads; default every core this process may use)
 Every key with its type and default: pipeline/config.py. Bad input gets one line naming the
 file and exit code 2; finished stages stay on disk.
 """
@@ -82,6 +83,7 @@ def _app(cfg: DictConfig) -> None:
     try:
         recon: ReconConfig = OmegaConf.to_object(cfg)
         recon.check()
+        torch.set_num_threads(recon.torch_threads())
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", UserWarning)
             run(recon)
@@ -138,8 +140,6 @@ def main() -> None:
             sys.exit(2)
         argv = [f"input={hydra_quote(str(video_dir.resolve()))}"] + argv[1:]
     check_config(argv)
-    # Rendering work per call is small; extra intra-op threads only spin against other processes.
-    torch.set_num_threads(1)
     sys.argv = [sys.argv[0]] + argv
     try:
         _app()

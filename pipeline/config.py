@@ -7,6 +7,7 @@ a reconstruction reads only its ``name``.
 """
 from __future__ import annotations
 
+import os
 import re
 from dataclasses import dataclass, field
 from typing import Optional
@@ -114,11 +115,12 @@ class EvaluateConfig:
 class ReconConfig:
     prior: PriorConfig = field(default_factory=PriorConfig)
     input: str = MISSING  # the VIDEO_DIR (given positionally)
-    workdir: str = MISSING
+    workdir: str = MISSING  # configs/recon.yaml: outputs/<input folder name>
     prior_dir: Optional[str] = None  # a prior folder in DeepSDF's layout; overrides prior=<name>
     seed: int = 0
-    force: list[str] = field(default_factory=list)  # stages to rerun even when done
-    only: Optional[str] = None  # run this one stage (its inputs must exist)
+    threads: Optional[int] = None  # torch threads; null: every core this process may use
+    force: list[str] = field(default_factory=list)  # stages to rerun even when done, e.g. [optimize,export]
+    only: Optional[str] = None  # run this one stage (its inputs must exist), e.g. export
     ingest: IngestConfig = field(default_factory=IngestConfig)
     poses: PosesConfig = field(default_factory=PosesConfig)
     observe: ObserveConfig = field(default_factory=ObserveConfig)
@@ -127,8 +129,15 @@ class ReconConfig:
     export: ExportConfig = field(default_factory=ExportConfig)
     evaluate: EvaluateConfig = field(default_factory=EvaluateConfig)
 
+    def torch_threads(self) -> int:
+        """``threads``, or every core this process may use (a launcher or taskset may give
+        it fewer than the machine has)."""
+        return int(self.threads) if self.threads else len(os.sched_getaffinity(0))
+
     def check(self) -> None:
         """Values the types allow but nothing can run with: an InputError naming the key."""
+        if self.threads is not None and self.threads < 1:
+            raise InputError("threads", f"must be at least 1 (or null: every core), got {self.threads}")
         for key, lo in (("ingest.stride", 1), ("ingest.max_frames", 0), ("ingest.max_side", 0),
                         ("poses.min_frames", 1), ("align.headings", 1), ("align.views", 1), ("align.image_side", 8),
                         ("optim.iters", 0), ("optim.views_per_step", 1), ("optim.rays_per_view", 0),

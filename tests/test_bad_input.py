@@ -162,7 +162,7 @@ def test_frames_without_pose_are_a_warning_in_the_summary(scene, tmp_path):  # n
 
 def _run_until(args, ckpt, at_least: int, sig) -> tuple[int, str]:
     """Start dist-recon, send ``sig`` once its checkpoint has reached ``at_least`` steps."""
-    proc = subprocess.Popen([str(BIN / "dist-recon"), *map(str, args)], stdout=subprocess.DEVNULL,
+    proc = subprocess.Popen([str(BIN / "dist-recon"), *map(str, args), "threads=1"], stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True)
     t0 = time.time()
     while time.time() - t0 < 240 and proc.poll() is None:

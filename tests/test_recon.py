@@ -21,7 +21,10 @@ FAST = ["optim.iters=6", "optim.image_side=48", "align.headings=2", "align.refin
 
 
 def _cli(*args, timeout=300):
-    return subprocess.run([str(BIN / "dist-recon"), *map(str, args)], capture_output=True, text=True, timeout=timeout)
+    # One torch thread a run: the suite runs two workers on two cores, and spinning
+    # intra-op threads slow down many times under contention.
+    return subprocess.run([str(BIN / "dist-recon"), *map(str, args), "threads=1"], capture_output=True, text=True,
+                          timeout=timeout)
 
 
 @pytest.fixture(scope="module")
@@ -216,7 +219,7 @@ def test_killed_optimize_resumes_to_the_same_result(scene, tmp_path):
     ref = tmp_path / "ref"
     assert _cli(*args, f"workdir={ref}").returncode == 0
     work = tmp_path / "killed"
-    proc = subprocess.Popen([str(BIN / "dist-recon"), *map(str, args), f"workdir={work}"],
+    proc = subprocess.Popen([str(BIN / "dist-recon"), *map(str, args), f"workdir={work}", "threads=1"],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     ckpt = work / "optim" / "ckpt.pt"
     t0 = time.time()
