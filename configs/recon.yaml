@@ -9,11 +9,14 @@ input: ???            # the VIDEO_DIR (given positionally)
 workdir: ${hydra:runtime.output_dir}   # outputs/<input folder name> by default
 
 hydra:
-  job:
-    chdir: false
   run:
     dir: outputs/${basename:${input}}
+  job:
+    chdir: false
+    config:
+      override_dirname:   # a sweep job's folder: dist-recon -m names it by the keys swept
+        exclude_keys: [input, workdir, prior_dir, threads, force, only]
   sweep:
     dir: outputs/${basename:${input}}-multirun
-    subdir: ${hydra.job.override_dirname}
+    subdir: ${slug:${hydra.job.override_dirname}}
   output_subdir: .hydra

@@ -21,6 +21,11 @@ Common overrides: prior=chair (or prior_dir=<folder>)  optim.iters=200  optim.tr
   optim.code_warmup=30 (the code's rate ramps up while the similarity settles)
   optim.refine_cameras=true (per-camera pose updates; export and evaluate use them)
   threads=2 (torch threads; default every core this process may use)
+Sweeps (Hydra multirun; a job's folder is named by the overrides that vary, and a rerun of a
+killed sweep finishes only what is missing):
+  dist-recon VIDEO_DIR -m optim.iters=100,200 threads=1
+  dist-recon VIDEO_DIR -m observe.depth_keep=dense,10%,100 hydra/launcher=joblib hydra.launcher.n_jobs=2
+  hydra/launcher=submitit_slurm on a cluster (docs/reconstruction.md, "Sweeps").
 Every key with its type and default: pipeline/config.py. Bad input gets one line naming the
 file and exit code 2; finished stages stay on disk.
 """
@@ -48,6 +53,8 @@ from .stages import REGISTRY, reconstruct
 # The default work dir outputs/<input folder name>; Hydra re-reads its run dir as a config
 # value, so a "$" there would start an interpolation.
 OmegaConf.register_new_resolver("basename", lambda p: Path(str(p)).resolve().name.replace("$", "_"), replace=True)
+# A sweep job's folder name from its overrides: one folder, whatever the values hold.
+OmegaConf.register_new_resolver("slug", lambda s: str(s).replace("/", "_").replace("$", "_") or "default", replace=True)
 KEY_FIGURES = {s.NAME: s.KEY_FIGURE for s in REGISTRY}
 
 
@@ -128,6 +135,21 @@ def hydra_quote(value: str) -> str:
     return "'" + value.replace("${", "\\${") + "'"
 
 
+def _name_jobs_by_what_varies(overrides: list[str]) -> str:
+    """The override naming each sweep job's folder by the keys it sweeps only (outputs/
+    <input>-multirun/optim.iters=100): the settings every job shares stay out of the name."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    try:
+        parsed = OverridesParser.create().parse_overrides([o for o in overrides if not o.startswith("hydra")])
+    except HydraException as e:
+        error("dist-recon", config_error(e))
+        sys.exit(2)
+    fixed = sorted({o.key_or_group for o in parsed if not o.is_sweep_override()}
+                   | {"input", "workdir", "prior_dir", "threads", "force", "only"})
+    return f"hydra.job.config.override_dirname.exclude_keys=[{','.join(fixed)}]"
+
+
 def main() -> None:
     argv = sys.argv[1:]
     if not argv or argv[0] in ("-h", "--help"):
@@ -139,7 +161,13 @@ def main() -> None:
             error("dist-recon", f"{video_dir}: no such directory")
             sys.exit(2)
         argv = [f"input={hydra_quote(str(video_dir.resolve()))}"] + argv[1:]
-    check_config(argv)
+    # Hydra's parser wants its flags before the overrides.
+    sweep = [a for a in argv if a in ("-m", "--multirun")]
+    argv = sweep + [a for a in argv if a not in sweep]
+    if sweep:  # a sweep's values (a=1,2) are checked in each of its jobs
+        argv.append(_name_jobs_by_what_varies(argv[len(sweep):]))
+    else:
+        check_config(argv)
     sys.argv = [sys.argv[0]] + argv
     try:
         _app()

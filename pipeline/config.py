@@ -130,9 +130,12 @@ class ReconConfig:
     evaluate: EvaluateConfig = field(default_factory=EvaluateConfig)
 
     def torch_threads(self) -> int:
-        """``threads``, or every core this process may use (a launcher or taskset may give
-        it fewer than the machine has)."""
-        return int(self.threads) if self.threads else len(os.sched_getaffinity(0))
+        """``threads``, or what a launcher leaves this job (joblib's workers get
+        OMP_NUM_THREADS = cores / jobs), or every core this process may use."""
+        if self.threads:
+            return int(self.threads)
+        omp = os.environ.get("OMP_NUM_THREADS", "")
+        return int(omp) if omp.isdigit() and int(omp) > 0 else len(os.sched_getaffinity(0))
 
     def check(self) -> None:
         """Values the types allow but nothing can run with: an InputError naming the key."""

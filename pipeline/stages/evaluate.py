@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import torch
 import trimesh
 
 import dist_core as dc
@@ -109,6 +110,7 @@ def run(cfg, workdir: Path, progress=None) -> StageResult:
         "frames_used": poses.get("frames_used"),
         "poses_source": poses.get("poses_source"),
         "mesh": str(workdir / "mesh.ply"),
+        "threads": torch.get_num_threads(),
     }
     write_report(workdir, report, _markdown(cfg, report, metrics))
     return StageResult(NAME, {"chamfer_x1000": report["chamfer_x1000"]}, True, time.perf_counter() - t0)
