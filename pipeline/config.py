@@ -45,7 +45,7 @@ class IngestConfig:
 
 @dataclass
 class PosesConfig:
-    min_frames: int = 5
+    min_frames: int = 5  # frames COLMAP must register (given poses: one is enough)
     exhaustive_max: int = 40  # exhaustive matching up to this many frames, sequential above
     overlap: int = 10  # sequential matching window
     focal_prior: float = 1.2  # focal = this * longer side when no intrinsics are given
@@ -59,6 +59,8 @@ class ObserveConfig:
 
 @dataclass
 class AlignConfig:
+    source: str = "search"  # search: visual hull, up and heading; given: the similarity in init_file
+    init_file: str = "init.json"  # given: in the input folder; {"scale", "R", "t"} or {"sim3": ..., "code": ...}
     headings: int = 16  # 22.5 degree steps, then
     refine_rounds: int = 3  # halvings of the step around the best (2.8 degrees)
     views: int = 8
@@ -158,6 +160,8 @@ class ReconConfig:
                 raise InputError(key, str(e)) from None
             if t.gradient not in ("dist", "implicit"):
                 raise InputError(f"{key}.gradient", f"must be dist or implicit, got {t.gradient!r}")
+        if self.align.source not in ("search", "given"):
+            raise InputError("align.source", f"must be search or given, got {self.align.source!r}")
         keep = str(self.observe.depth_keep)
         if not (keep == "dense" or re.fullmatch(r"\d+(\.\d+)?%", keep) and 0 < float(keep[:-1]) <= 100
                 or keep.isdigit() and int(keep) > 0):

@@ -108,7 +108,7 @@ class FrameIndex:
     height: int
     source_size: list[int]  # [W, H]
     scale: float
-    source_kind: str  # video | images
+    source_kind: str  # video | images | none (views of depth or masks alone: no frames/ images)
     frames: list[dict]  # {"name", "source", "index", "sharpness"} per kept frame
     rejected_blurry: list[str] = field(default_factory=list)
     input_names: list[str] = field(default_factory=list)
@@ -120,6 +120,11 @@ class FrameIndex:
     @property
     def size(self) -> tuple[int, int]:  # (W, H), OpenCV's order
         return self.width, self.height
+
+    @property
+    def colour(self) -> bool:
+        """Whether ``frames/`` holds images (not for an input of depth or masks alone)."""
+        return self.source_kind != "none"
 
 
 def write_frames(workdir: Path, index: FrameIndex, images: dict[str, np.ndarray]) -> None:
@@ -407,6 +412,18 @@ def _read_fit(path: Path) -> Fit:
 def _write_fit(path: Path, code: torch.Tensor, sim: Similarity, extra: dict) -> None:
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     write_json(path, {"code": code.detach().tolist(), "sim3": sim.to_dict(), **extra})
+
+
+def read_given_start(path: Path) -> tuple[Similarity, torch.Tensor | None]:
+    """A user's start: a similarity file (like ``gt/sim3.json``), or an init.json with
+    ``sim3`` and, optionally, ``code``."""
+    doc = read_json(path)
+    if "sim3" not in doc:
+        return Similarity.parse(doc, path), None
+    if "code" not in doc:
+        return Similarity.parse(doc["sim3"], path), None
+    fit = _read_fit(path)
+    return fit.sim, fit.code
 
 
 def read_init(workdir: Path) -> Fit:

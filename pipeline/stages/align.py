@@ -23,7 +23,7 @@ import torch
 import dist_core as dc
 
 from ..errors import InputError
-from ..formats import CAMERAS, Similarity, stage_cameras, write_init
+from ..formats import CAMERAS, Similarity, read_given_start, stage_cameras, write_init
 from ..priors.load import load_prior
 from .contract import StageResult, cached, done_key, input_text, settings_hash
 from .observe import observations
@@ -114,11 +114,31 @@ def _normalisation(hull: np.ndarray, voxel: np.ndarray, R: np.ndarray) -> tuple[
     return R @ c, 1.03 * float(radius)
 
 
+def _given(cfg, workdir: Path) -> dict:
+    """The placement the user knows (DIST's sparse-depth and camera experiments)."""
+    path = Path(cfg.input) / cfg.align.init_file
+    if not path.exists():
+        raise InputError(path, "missing: align.source=given reads the start similarity from it")
+    sim, code = read_given_start(path)
+    L = load_prior(cfg.prior_ref).spec.code_size
+    if code is None:
+        code = torch.zeros(L)
+    elif code.numel() != L:
+        raise InputError(path, f"its code has {code.numel()} values, the prior's {L}")
+    write_init(workdir, code, sim, source="given", file=str(path))
+    return {"source": "given", "best_iou": None, "scale": round(sim.scale, 4)}
+
+
 def _align(cfg, workdir: Path) -> dict:
+    if cfg.align.source == "given":
+        return _given(cfg, workdir)
     cams, names = stage_cameras(workdir)
     masks, _ = observations(workdir)
     if masks is None:
-        raise InputError(cfg.input, "no masks/: the alignment needs object masks")
+        raise InputError(cfg.input, "no masks/: the alignment needs object masks (or the placement: align.source=given)")
+    if len(masks) < 2:
+        raise InputError(cfg.input, f"the visual hull needs at least 2 views with masks, this input has {len(masks)} "
+                                    f"(with the placement known: align.source=given)")
     hull, voxel = visual_hull(cams, masks, cfg.align.hull_resolution)
     up = up_direction(cams)
     R_up = dc.rotation_y_to(up)
@@ -157,9 +177,12 @@ def _align(cfg, workdir: Path) -> dict:
 
 
 def run(cfg, workdir: Path, progress=None) -> StageResult:
-    """Reads ``cameras.json`` and ``observe/masks.npy``; writes ``init.json``: the start
-    similarity (``sim3``), the start code (the prior's mean, 0), the up direction, the visual
+    """Reads ``cameras.json`` and ``observe/masks.npy`` (``align.source=given``: the input's
+    ``align.init_file`` instead); writes ``init.json``: the start similarity (``sim3``), the
+    start code (the prior's mean, 0), and, from the search, the up direction, the visual
     hull's size and every heading hypothesis with its silhouette IoU."""
     workdir = Path(workdir)
-    key = settings_hash(cfg.align, cfg.prior_ref, input_text(workdir, CAMERAS, "poses"), done_key(workdir, "observe"))
+    given = Path(cfg.input) / cfg.align.init_file
+    key = settings_hash(cfg.align, cfg.prior_ref, input_text(workdir, CAMERAS, "poses"), done_key(workdir, "observe"),
+                        given.read_text() if cfg.align.source == "given" and given.exists() else None)
     return cached(workdir, NAME, key, ["init.json"], lambda: _align(cfg, workdir))

@@ -51,12 +51,15 @@ def chamfer_vs_gt(workdir: Path, gt: Path, n_points: int, seed: int) -> dict:
     true_cams = read_cameras(gt / CAMERAS)
     true = _centres(true_cams.camera(), true_cams.names)
     common = sorted(set(est) & set(true))
-    if len(common) < 3:  # a similarity needs three camera centres
+    A = np.array([est[n] for n in common]).reshape(-1, 3)
+    B = np.array([true[n] for n in common]).reshape(-1, 3)
+    if len(common) >= 3:
+        s, R, t = umeyama(A, B)
+    elif common and read_cameras(workdir / CAMERAS).source == "given":
+        s, R, t = 1.0, np.eye(3), np.zeros(3)  # one or two given views: already in the truth's world
+    else:  # a similarity needs three camera centres
         raise InputError(gt / CAMERAS, f"names {len(common)} of the {len(est)} reconstructed frames; "
                                        f"at least 3 are needed to compare with the truth")
-    A = np.array([est[n] for n in common])
-    B = np.array([true[n] for n in common])
-    s, R, t = umeyama(A, B)
     resid = np.linalg.norm((s * A @ R.T + t) - B, axis=1)
     g = read_similarity(gt / "sim3.json")
     v = (s * np.asarray(est_world.vertices) @ R.T + t - g.t) @ g.R / g.scale  # est world -> true world -> canonical
@@ -65,7 +68,7 @@ def chamfer_vs_gt(workdir: Path, gt: Path, n_points: int, seed: int) -> dict:
         return {"chamfer_x1000": None, "camera_centre_rmse": float(np.sqrt((resid ** 2).mean())), "note": "empty mesh"}
     cd = dc.chamfer_meshes(v, np.asarray(est_world.faces), np.asarray(gt_mesh.vertices), np.asarray(gt_mesh.faces),
                            n_points=n_points, seed=seed)
-    scene_scale = float(np.linalg.norm(B - B.mean(0), axis=1).mean())
+    scene_scale = float(np.linalg.norm(B - B.mean(0), axis=1).mean()) or float(np.linalg.norm(B, axis=1).mean())
     return {"chamfer_x1000": 1000 * cd, "camera_centre_rmse": float(np.sqrt((resid ** 2).mean())),
             "camera_centre_rmse_relative": float(np.sqrt((resid ** 2).mean()) / scene_scale),
             "cameras_compared": len(common), "umeyama_scale": s}

@@ -15,11 +15,11 @@ import torch
 
 import dist_core as dc
 
-from ..formats import read_frame, read_result, stage_cameras
+from ..formats import read_result, stage_cameras
 from ..priors.load import decoder_mesh, load_prior
 from .contract import StageResult, cached, done_key, settings_hash
 from .observe import observations
-from .views import overlay, silhouettes, spread
+from .views import backdrop, overlay, silhouettes, spread
 
 NAME = "export"
 KEY_FIGURE = "faces"
@@ -42,7 +42,7 @@ def _export(cfg, workdir: Path) -> dict:
     for i in sel:
         hit = silhouettes(wf, cams[[int(i)]], rcfg)[0].numpy()
         cv2.imwrite(str(workdir / "overlays" / f"{names[i]}.png"),
-                    overlay(read_frame(workdir, names[i]), hit, None if masks is None else masks[i]))
+                    overlay(backdrop(workdir, names[i]), hit, None if masks is None else masks[i]))
     return {"vertices": int(len(verts)), "faces": int(len(faces)), "overlays": int(len(sel))}
 
 

@@ -14,7 +14,7 @@ import numpy as np
 
 from ..console import native_output_to
 from ..errors import InputError
-from ..formats import FrameIndex, image_files, read_frame_index, read_image, write_frames
+from ..formats import FrameIndex, image_files, read_depth, read_frame_index, read_image, read_mask, write_frames
 from .contract import StageResult, cached, settings_hash
 
 NAME = "ingest"
@@ -40,9 +40,13 @@ def find_source(video_dir: Path) -> tuple[str, list[Path]]:
             stems[f.stem] = f
         return "images", files
     videos = sorted(p for p in video_dir.iterdir() if p.suffix.lower() in VIDEO_EXT)
-    if not videos:
-        raise InputError(video_dir, "no video file (*.mp4|*.mov|*.avi) and no images/ folder")
-    return "video", videos[:1]
+    if videos:
+        return "video", videos[:1]
+    for sub, ext in (("depth", (".png", ".npy")), ("masks", (".png", ".jpg", ".jpeg"))):
+        files = sorted(p for p in (video_dir / sub).glob("*") if p.suffix.lower() in ext)
+        if files:  # no colour (DIST's sparse-depth setting): the frames are these views
+            return "observations", files
+    raise InputError(video_dir, "no video file (*.mp4|*.mov|*.avi), no images/ folder and no masks/ or depth/")
 
 
 def _read_video(path: Path, log: Path):
@@ -72,7 +76,25 @@ def sharpness(img: np.ndarray) -> float:
     return float(cv2.Laplacian(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY), cv2.CV_64F).var())
 
 
+def _views_without_colour(cfg, workdir: Path, files: list[Path]) -> dict:
+    """Frames named after the depth (or mask) files, at their size; no images are written."""
+    shapes = {p: (read_depth(p) if p.parent.name == "depth" else read_mask(p)).shape for p in files}
+    H, W = shapes[files[0]]
+    odd = next((p for p in files if shapes[p] != (H, W)), None)
+    if odd is not None:
+        raise InputError(odd, f"is {shapes[odd][1]}x{shapes[odd][0]}, {files[0].name} is {W}x{H}")
+    c = cfg.ingest
+    scale = min(1.0, c.max_side / max(H, W)) if c.max_side else 1.0
+    size = (round(W * scale), round(H * scale))
+    records = [{"name": p.stem, "source": f"{p.parent.name}/{p.name}", "index": i, "sharpness": None}
+               for i, p in enumerate(files)]
+    write_frames(workdir, FrameIndex(size[0], size[1], [W, H], scale, "none", records, [], [p.stem for p in files]), {})
+    return {"frames": len(records), "rejected_blurry": 0, "size": [size[0], size[1]], "colour": False}
+
+
 def _ingest(cfg, workdir: Path, kind: str, files: list[Path]) -> dict:
+    if kind == "observations":
+        return _views_without_colour(cfg, workdir, files)
     c = cfg.ingest
     frames = list(_read_video(files[0], workdir / "ingest.log") if kind == "video" else _read_images(files))
     sizes = {f[2].shape[:2] for f in frames}
@@ -112,15 +134,16 @@ def _ingest(cfg, workdir: Path, kind: str, files: list[Path]) -> dict:
 def frames_intact(workdir: Path) -> bool:
     """Every frame frames.json names is on disk (a deleted one means ingest runs again)."""
     try:
-        names = read_frame_index(workdir).names
+        index = read_frame_index(workdir)
     except InputError:
         return False
-    return all((workdir / "frames" / f"{n}.png").exists() for n in names)
+    return not index.colour or all((workdir / "frames" / f"{n}.png").exists() for n in index.names)
 
 
 def run(cfg, workdir: Path, progress=None) -> StageResult:
-    """Reads the input's video or ``images/``; writes ``frames/<name>.png`` and ``frames.json``
-    (the kept frames, their size, the resize scale, the blurry frames rejected)."""
+    """Reads the input's video or ``images/`` (without either: the names and size of its
+    ``depth/`` or ``masks/`` files); writes ``frames/<name>.png`` and ``frames.json`` (the kept
+    frames, their size, the resize scale, the blurry frames rejected)."""
     workdir = Path(workdir)
     kind, files = find_source(Path(cfg.input))
     key = settings_hash(cfg.ingest, [str(f) for f in files], [f.stat().st_mtime_ns for f in files])

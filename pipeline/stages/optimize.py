@@ -40,12 +40,13 @@ import torch
 import dist_core as dc
 from dist_core import losses
 
-from ..formats import (CAMERAS, REFINED_CAMERAS, Fit, Similarity, read_cameras, read_frame, read_init,
+from ..errors import InputError
+from ..formats import (CAMERAS, REFINED_CAMERAS, Fit, Similarity, read_cameras, read_frame, read_frame_index, read_init,
                        write_cameras, write_result)
 from ..priors.load import load_prior
 from .contract import StageResult, cached, input_text, settings_hash
 from .observe import observations
-from .views import masks_at, overlay, spread
+from .views import backdrop, masks_at, overlay, spread
 
 NAME = "optimize"
 KEY_FIGURE = "mean_iou"
@@ -91,6 +92,9 @@ class Problem:
             self.depth = torch.nn.functional.interpolate(self.full_depth[:, None], size=size, mode="nearest")[:, 0]
         self.band = outline_band(masks) if masks is not None else None
         self.use_photo = cfg.optim.w_photo > 0
+        if self.use_photo and not read_frame_index(workdir).colour:
+            raise InputError("optim.w_photo", "the photometric term needs colour frames; this input has depth or "
+                                              "masks alone")
         if self.use_photo:
             self._photometric(workdir)
         self.prior = load_prior(cfg.prior_ref)
@@ -306,7 +310,7 @@ def _preview(prob: Problem, code, sim, workdir: Path, out: Path, view: int = 0) 
         wf = prob.field(code, sim)
         o = prob.render(wf, prob.cams[[view]])
     H, W = prob.cams.size
-    img = cv2.resize(read_frame(workdir, prob.names[view]), (W, H), interpolation=cv2.INTER_AREA)
+    img = cv2.resize(backdrop(workdir, prob.names[view]), (W, H), interpolation=cv2.INTER_AREA)
     hit = o.hit[0].numpy()
     over = overlay(img, hit, None if prob.masks is None else prob.masks[view].numpy())
     nrm = ((o.normal[0].numpy() * 0.5 + 0.5) * 255 * hit[..., None]).astype(np.uint8)[..., ::-1]

@@ -133,15 +133,17 @@ def _poses(cfg, workdir: Path, index, known: set[str]) -> dict:
             poses, source = _model_poses(pycolmap.Reconstruction(str(model)), names, scale), "colmap_model"
         elif (src / "transforms.json").exists():
             poses, source = from_nerfstudio(src / "transforms.json", known, scale), "nerfstudio"
+        elif not index.colour:
+            raise InputError(src, "no colour frames for COLMAP (depth or masks alone): give the poses in cameras.json")
         else:
             poses, pts = run_colmap(cfg, workdir, names, index.size, K_known)
             source = "colmap"
     used = [n for n in names if n in poses]
     dropped = [n for n in names if n not in poses]
-    if len(used) < cfg.poses.min_frames:
+    need = cfg.poses.min_frames if source == "colmap" else 1  # SfM needs several; known poses one
+    if len(used) < need:
         where = workdir / "colmap" if source == "colmap" else src
-        raise InputError(where, f"only {len(used)} of {len(names)} frames have poses ({source}); "
-                                f"at least {cfg.poses.min_frames} needed")
+        raise InputError(where, f"only {len(used)} of {len(names)} frames have poses ({source}); at least {need} needed")
     f64 = lambda k: torch.tensor(np.stack([poses[n][k] for n in used]), dtype=torch.float64)  # noqa: E731
     write_cameras(workdir / CAMERAS, dc.Camera(f64(0), f64(1), f64(2), (index.height, index.width)), used, source)
     if pts is not None:

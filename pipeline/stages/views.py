@@ -1,11 +1,15 @@
 """What several stages do with views: pick them, score them, and draw on them."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import cv2
 import numpy as np
 import torch
 
 import dist_core as dc
+
+from ..formats import read_frame, read_frame_index
 
 
 def spread(n: int, k: int) -> np.ndarray:
@@ -24,6 +28,13 @@ def silhouettes(field, cams: dc.Camera, cfg: dc.TracerConfig) -> torch.Tensor:
     """The rendered silhouettes [B, H, W] bool (the march's hits; no gradient)."""
     with torch.no_grad():
         return dc.render(field, cams, cfg, silhouette=False, normals=False).hit
+
+
+def backdrop(workdir: Path, name: str) -> np.ndarray:
+    """What a picture of frame ``name`` is drawn on [H, W, 3] BGR: the ingested frame, or
+    black where the input has no colour (depth or masks alone)."""
+    index = read_frame_index(workdir)
+    return read_frame(workdir, name) if index.colour else np.zeros((index.height, index.width, 3), np.uint8)
 
 
 def overlay(frame: np.ndarray, hit: np.ndarray, mask: np.ndarray | None) -> np.ndarray:
