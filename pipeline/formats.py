@@ -19,6 +19,7 @@ import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Iterable
 
 import numpy as np
 import torch
@@ -127,13 +128,13 @@ class FrameIndex:
         return self.source_kind != "none"
 
 
-def write_frames(workdir: Path, index: FrameIndex, images: dict[str, np.ndarray]) -> None:
-    """``frames/<name>.png`` for every kept frame (BGR uint8), then ``frames.json``."""
+def write_frames(workdir: Path, index: FrameIndex, images: Iterable[tuple[str, np.ndarray]]) -> None:
+    """``frames/<name>.png`` for every (name, BGR uint8 image) as it comes, then ``frames.json``."""
     out = Path(workdir) / "frames"
     out.mkdir(parents=True, exist_ok=True)
     for old in out.glob("*.png"):
         old.unlink()
-    for name, img in images.items():
+    for name, img in images:
         write_image(out / f"{name}.png", img)
     write_json(Path(workdir) / "frames.json", {
         "source_kind": index.source_kind, "width": index.width, "height": index.height,

@@ -270,3 +270,27 @@ def test_colmap_poses_repeat_exactly_for_the_same_frames(tmp_path):
     assert centres[0].keys() == centres[1].keys()
     for n in centres[0]:
         np.testing.assert_array_equal(centres[0][n], centres[1][n])
+
+
+def test_ingest_streams_a_video_and_keeps_the_sharpest_frame_of_each_stride_window(tmp_path):
+    """stride=3 over a video whose middle frame of every three is the sharp one: those are
+    kept, and the frames written are the decoded frames resized (one pass to score, one to
+    write: the video is never held in memory)."""
+    rng = np.random.default_rng(0)
+    base = (rng.random((96, 128, 3)) * 255).astype(np.uint8)
+    src = tmp_path / "vid"
+    src.mkdir()
+    writer = cv2.VideoWriter(str(src / "clip.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 10, (128, 96))
+    for i in range(12):
+        writer.write(base if i % 3 == 1 else cv2.GaussianBlur(base, (9, 9), 3))
+    writer.release()
+    work = tmp_path / "w"
+    r = _cli(src, f"workdir={work}", "only=ingest", "ingest.stride=3", "ingest.max_side=64", "ingest.blur_reject=false")
+    assert r.returncode == 0, r.stderr[-2000:]
+    doc = json.loads((work / "frames.json").read_text())
+    assert [f["index"] for f in doc["frames"]] == [1, 4, 7, 10] and len(doc["input_names"]) == 12
+    cap = cv2.VideoCapture(str(src / "clip.avi"))
+    decoded = [cap.read()[1] for _ in range(12)]
+    for f in doc["frames"]:
+        want = cv2.resize(decoded[f["index"]], (64, 48), interpolation=cv2.INTER_AREA)
+        np.testing.assert_array_equal(cv2.imread(str(work / "frames" / f"{f['name']}.png")), want)

@@ -66,11 +66,6 @@ def _read_video(path: Path, log: Path):
         raise InputError(path, "no decodable frames (corrupt video?)")
 
 
-def _read_images(files: list[Path]):
-    for p in files:
-        yield p.stem, str(p.name), read_image(p)
-
-
 def sharpness(img: np.ndarray) -> float:
     """Variance of the Laplacian of the grey image: low for blurred frames."""
     return float(cv2.Laplacian(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY), cv2.CV_64F).var())
@@ -88,23 +83,46 @@ def _views_without_colour(cfg, workdir: Path, files: list[Path]) -> dict:
     size = (round(W * scale), round(H * scale))
     records = [{"name": p.stem, "source": f"{p.parent.name}/{p.name}", "index": i, "sharpness": None}
                for i, p in enumerate(files)]
-    write_frames(workdir, FrameIndex(size[0], size[1], [W, H], scale, "none", records, [], [p.stem for p in files]), {})
+    write_frames(workdir, FrameIndex(size[0], size[1], [W, H], scale, "none", records, [], [p.stem for p in files]), [])
     return {"frames": len(records), "rejected_blurry": 0, "size": [size[0], size[1]], "colour": False}
+
+
+def _frames(kind: str, files: list[Path], log: Path, only: set[int] | None = None):
+    """(index, name, source, image) of the input's frames, one at a time (a long video never
+    sits in memory); ``only``: just these indices (a video is still decoded in order)."""
+    if kind == "video":
+        for i, (name, source, img) in enumerate(_read_video(files[0], log)):
+            if only is None or i in only:
+                yield i, name, source, img
+        return
+    for i, p in enumerate(files):
+        if only is None or i in only:
+            yield i, p.stem, p.name, read_image(p)
 
 
 def _ingest(cfg, workdir: Path, kind: str, files: list[Path]) -> dict:
     if kind == "observations":
         return _views_without_colour(cfg, workdir, files)
     c = cfg.ingest
-    frames = list(_read_video(files[0], workdir / "ingest.log") if kind == "video" else _read_images(files))
-    sizes = {f[2].shape[:2] for f in frames}
-    if len(sizes) > 1:
-        first = frames[0][2].shape[:2]
-        odd = next(f for f in frames if f[2].shape[:2] != first)
-        raise InputError(Path(cfg.input) / ("images/" + odd[1] if kind == "images" else files[0].name),
-                         f"frames of mixed sizes: {odd[2].shape[1]}x{odd[2].shape[0]} vs {first[1]}x{first[0]}")
-    keep = list(range(0, len(frames), max(1, int(c.stride))))
-    sharp = {i: sharpness(frames[i][2]) for i in keep}
+    where = lambda source: Path(cfg.input) / "images" / source if kind == "images" else files[0]  # noqa: E731
+    stride = max(1, int(c.stride))
+    names, sources, best = [], [], {}  # best: stride window -> (sharpness, frame index)
+    first = None
+    # Pass 1: sizes and sharpness only; in each stride window the sharpest frame is the candidate.
+    for i, name, source, img in _frames(kind, files, workdir / "ingest.log"):
+        if first is None:
+            first = img.shape[:2]
+        elif img.shape[:2] != first:
+            raise InputError(where(source), f"frames of mixed sizes: {img.shape[1]}x{img.shape[0]} vs "
+                                            f"{first[1]}x{first[0]}")
+        names.append(name)
+        sources.append(source)
+        sh = sharpness(img)
+        w = i // stride
+        if w not in best or sh > best[w][0]:
+            best[w] = (sh, i)
+    sharp = {i: sh for sh, i in best.values()}
+    keep = sorted(sharp)
     rejected = []
     if c.blur_reject and len(keep) > 2:
         med = float(np.median(list(sharp.values())))
@@ -114,20 +132,19 @@ def _ingest(cfg, workdir: Path, kind: str, files: list[Path]) -> dict:
         keep = [keep[round(j)] for j in np.linspace(0, len(keep) - 1, int(c.max_frames))]
     if not keep:
         raise InputError(cfg.input, "no frames left after stride and blur rejection")
-    H, W = frames[0][2].shape[:2]
+    H, W = first
     scale = min(1.0, c.max_side / max(H, W)) if c.max_side else 1.0
     size = (round(W * scale), round(H * scale))
     if min(size) < MIN_SIDE:
-        raise InputError(Path(cfg.input) / "images" / frames[0][1] if kind == "images" else files[0],
-                         f"frames of {W}x{H} are {size[0]}x{size[1]} after resizing (ingest.max_side={c.max_side}); "
-                         f"both sides must be at least {MIN_SIDE} pixels")
-    images, records = {}, []
-    for i in keep:
-        name, source, img = frames[i]
-        images[name] = cv2.resize(img, size, interpolation=cv2.INTER_AREA) if scale != 1.0 else img
-        records.append({"name": name, "source": source, "index": i, "sharpness": round(sharp[i], 2)})
-    write_frames(workdir, FrameIndex(size[0], size[1], [W, H], scale, kind, records,
-                                     [frames[i][0] for i in rejected], [f[0] for f in frames]), images)
+        raise InputError(where(sources[0]), f"frames of {W}x{H} are {size[0]}x{size[1]} after resizing "
+                                            f"(ingest.max_side={c.max_side}); both sides must be at least "
+                                            f"{MIN_SIDE} pixels")
+    records = [{"name": names[i], "source": sources[i], "index": i, "sharpness": round(sharp[i], 2)} for i in keep]
+    # Pass 2: decode again and write the kept frames as they come.
+    images = ((name, cv2.resize(img, size, interpolation=cv2.INTER_AREA) if scale != 1.0 else img)
+              for _, name, _, img in _frames(kind, files, workdir / "ingest.log", set(keep)))
+    write_frames(workdir, FrameIndex(size[0], size[1], [W, H], scale, kind, records, [names[i] for i in rejected],
+                                     names), images)
     return {"frames": len(records), "rejected_blurry": len(rejected), "size": [size[0], size[1]]}
 
 
