@@ -36,7 +36,7 @@ class TracerSection:
 
 @dataclass
 class IngestConfig:
-    stride: int = 1
+    stride: int = 1  # keep the sharpest frame of every window of this many
     max_frames: int = 40  # thinned evenly to at most this many
     max_side: int = 320  # longer image side after resizing
     blur_reject: bool = True

@@ -1,9 +1,11 @@
 """Stage ``ingest``: frames from a video file (OpenCV) or ``images/`` -> ``frames/`` + ``frames.json``.
 
-Options (``cfg.ingest``): ``stride`` (keep every k-th frame), ``max_frames`` (then thin evenly
+Options (``cfg.ingest``): ``stride`` (keep the sharpest frame of every k), ``max_frames`` (then thin evenly
 to at most this many), ``max_side`` (resize so the longer side is at most this, keeping the
 aspect), ``blur_reject`` with ``blur_ratio`` (drop frames whose variance of the Laplacian is
 below ``blur_ratio`` times the median: motion-blurred frames hurt matching and silhouettes).
+Frames are read twice, one at a time (to score, then to write), so a long video never sits in
+memory.
 """
 from __future__ import annotations
 
