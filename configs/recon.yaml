@@ -6,11 +6,11 @@ defaults:
   - _self_
 
 input: ???            # the VIDEO_DIR (given positionally)
-workdir: ${hydra:runtime.output_dir}   # outputs/<input folder name> by default
+workdir: ${hydra:runtime.output_dir}   # hydra.run.dir below by default
 
 hydra:
   run:
-    dir: outputs/${basename:${input}}
+    dir: ${default_workdir:${input}}   # outputs/<input folder name>, another name if another input has it
   job:
     chdir: false
     config:

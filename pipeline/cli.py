@@ -31,6 +31,7 @@ file and exit code 2; finished stages stay on disk.
 """
 from __future__ import annotations
 
+import hashlib
 import re
 import sys
 import warnings
@@ -48,11 +49,30 @@ from . import CONFIG_DIR
 from .config import ReconConfig, compose
 from .console import Bars, console, error, say
 from .errors import InputError
+from .formats import read_run_log
 from .stages import REGISTRY, reconstruct
 
-# The default work dir outputs/<input folder name>; Hydra re-reads its run dir as a config
-# value, so a "$" there would start an interpolation.
+def default_workdir(video_dir: str) -> str:
+    """``outputs/<input folder name>``, unless a run of another input with the same folder name
+    is there (its ``run.json`` says which): then ``outputs/<name>-<hash of the path>``, so the
+    second input never overwrites the first. Hydra re-reads its run dir as a config value, so
+    a "$" in the name would start an interpolation: it becomes "_"."""
+    path = Path(str(video_dir)).resolve()
+    name = path.name.replace("$", "_")
+    base = Path("outputs") / name
+    try:
+        there = read_run_log(base).get("input")
+    except InputError:  # a damaged run.json: whose it was is unknown
+        there = None
+    if there is None and base.exists() and any(base.iterdir()) and not (base / "run.json").exists():
+        there = str(path)  # a work dir from before run.json named its input: take it as this one's
+    if there in (None, str(path)):
+        return str(base)
+    return f"{base}-{hashlib.sha1(str(path).encode()).hexdigest()[:8]}"
+
+
 OmegaConf.register_new_resolver("basename", lambda p: Path(str(p)).resolve().name.replace("$", "_"), replace=True)
+OmegaConf.register_new_resolver("default_workdir", default_workdir, replace=True)
 # A sweep job's folder name from its overrides: one folder, whatever the values hold.
 OmegaConf.register_new_resolver("slug", lambda s: str(s).replace("/", "_").replace("$", "_") or "default", replace=True)
 KEY_FIGURES = {s.NAME: s.KEY_FIGURE for s in REGISTRY}

@@ -209,3 +209,22 @@ def test_killed_three_times_resumes_to_the_same_result(scene, tmp_path):  # noqa
     b = json.loads((work / "optim" / "result.json").read_text())
     np.testing.assert_allclose(a["code"], b["code"], rtol=0, atol=1e-6)
     np.testing.assert_allclose(a["sim3"]["t"], b["sim3"]["t"], rtol=0, atol=1e-6)
+
+
+def test_two_inputs_of_the_same_name_get_their_own_default_work_dirs(scene, tmp_path):  # noqa: F811
+    src, prior = scene
+    a = _copy(src, tmp_path / "a" / "scene")
+    b = _copy(src, tmp_path / "b" / "scene")
+
+    def run(video):
+        r = subprocess.run([str(BIN / "dist-recon"), str(video), "only=ingest", "threads=1"], cwd=tmp_path,
+                           capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, r.stderr
+        return {p.name for p in (tmp_path / "outputs").iterdir()}
+
+    assert run(a) == {"scene"}
+    second = run(b) - {"scene"}
+    assert len(second) == 1 and next(iter(second)).startswith("scene-")
+    assert run(a) == run(b) == {"scene", *second}  # each keeps its own
+    for d in (tmp_path / "outputs").iterdir():
+        assert json.loads((d / "run.json").read_text())["input"] in (str(a), str(b))

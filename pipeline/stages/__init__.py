@@ -32,7 +32,8 @@ def reconstruct(cfg, progress_for: Callable[[str], Callable] | None = None) -> l
         workdir.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise InputError(workdir, f"cannot be made ({e.strerror})") from None
-    log = {"started": time.strftime("%Y-%m-%dT%H:%M:%S"), "stages": {}}
+    log = {"started": time.strftime("%Y-%m-%dT%H:%M:%S"), "input": str(Path(cfg.input).resolve()), "stages": {}}
+    write_run_log(workdir, log)  # first of all: the default work dir of another input is told apart by it
     results = []
     for stage in REGISTRY:
         if cfg.only and stage.NAME != cfg.only:
