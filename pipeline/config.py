@@ -38,7 +38,8 @@ class TracerSection:
 class IngestConfig:
     stride: int = 1  # keep the sharpest frame of every window of this many
     max_frames: int = 40  # thinned evenly to at most this many
-    max_side: int = 320  # longer image side after resizing
+    max_side: int = 320  # longer image side after resizing (the fit's images)
+    sfm_max_side: int = 1600  # longer side of the frames COLMAP's features see (never upscaled); 0: the input's
     blur_reject: bool = True
     blur_ratio: float = 0.3  # drop frames whose sharpness is below this fraction of the median
 
@@ -143,7 +144,7 @@ class ReconConfig:
         """Values the types allow but nothing can run with: an InputError naming the key."""
         if self.threads is not None and self.threads < 1:
             raise InputError("threads", f"must be at least 1 (or null: every core), got {self.threads}")
-        for key, lo in (("ingest.stride", 1), ("ingest.max_frames", 0), ("ingest.max_side", 0),
+        for key, lo in (("ingest.stride", 1), ("ingest.max_frames", 0), ("ingest.max_side", 0), ("ingest.sfm_max_side", 0),
                         ("poses.min_frames", 1), ("align.headings", 1), ("align.views", 1), ("align.image_side", 8),
                         ("optim.iters", 0), ("optim.views_per_step", 1), ("optim.rays_per_view", 0),
                         ("optim.image_side", 8), ("optim.ckpt_every", 1), ("optim.val_views", 1), ("optim.val_every", 1),

@@ -113,6 +113,7 @@ class FrameIndex:
     frames: list[dict]  # {"name", "source", "index", "sharpness"} per kept frame
     rejected_blurry: list[str] = field(default_factory=list)
     input_names: list[str] = field(default_factory=list)
+    sfm_scale: float | None = None  # frames_sfm/: the frames COLMAP sees at this input scale; None: frames/
 
     @property
     def names(self) -> list[str]:
@@ -128,18 +129,25 @@ class FrameIndex:
         return self.source_kind != "none"
 
 
-def write_frames(workdir: Path, index: FrameIndex, images: Iterable[tuple[str, np.ndarray]]) -> None:
-    """``frames/<name>.png`` for every (name, BGR uint8 image) as it comes, then ``frames.json``."""
-    out = Path(workdir) / "frames"
-    out.mkdir(parents=True, exist_ok=True)
-    for old in out.glob("*.png"):
-        old.unlink()
-    for name, img in images:
+def write_frames(workdir: Path, index: FrameIndex,
+                 images: Iterable[tuple[str, np.ndarray, np.ndarray | None]]) -> None:
+    """For every (name, image, image for COLMAP or None) as it comes (BGR uint8):
+    ``frames/<name>.png`` and ``frames_sfm/<name>.png``; then ``frames.json``."""
+    out, sfm = Path(workdir) / "frames", Path(workdir) / "frames_sfm"
+    for d in (out, sfm):
+        d.mkdir(parents=True, exist_ok=True)
+        for old in d.glob("*.png"):
+            old.unlink()
+    for name, img, big in images:
         write_image(out / f"{name}.png", img)
+        if big is not None:
+            write_image(sfm / f"{name}.png", big)
+    if not any(sfm.iterdir()):
+        sfm.rmdir()
     write_json(Path(workdir) / "frames.json", {
         "source_kind": index.source_kind, "width": index.width, "height": index.height,
         "source_size": list(index.source_size), "scale": index.scale, "frames": index.frames,
-        "rejected_blurry": index.rejected_blurry, "input_names": index.input_names})
+        "rejected_blurry": index.rejected_blurry, "input_names": index.input_names, "sfm_scale": index.sfm_scale})
 
 
 def read_frame_index(workdir: Path) -> FrameIndex:
@@ -148,7 +156,7 @@ def read_frame_index(workdir: Path) -> FrameIndex:
     try:
         return FrameIndex(int(d["width"]), int(d["height"]), list(d["source_size"]), float(d["scale"]),
                           d["source_kind"], list(d["frames"]), list(d.get("rejected_blurry", [])),
-                          list(d.get("input_names", [f["name"] for f in d["frames"]])))
+                          list(d.get("input_names", [f["name"] for f in d["frames"]])), d.get("sfm_scale"))
     except (KeyError, TypeError, ValueError):
         raise InputError(path, "not a frames.json written by ingest (rerun with force=[ingest])") from None
 

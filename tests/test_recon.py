@@ -294,3 +294,25 @@ def test_ingest_streams_a_video_and_keeps_the_sharpest_frame_of_each_stride_wind
     for f in doc["frames"]:
         want = cv2.resize(decoded[f["index"]], (64, 48), interpolation=cv2.INTER_AREA)
         np.testing.assert_array_equal(cv2.imread(str(work / "frames" / f"{f['name']}.png")), want)
+
+
+def test_colmap_sees_larger_frames_than_the_fit_with_intrinsics_scaled_between_them(tmp_path):
+    """640x480 frames: the fit gets 320x240, COLMAP's features the full 640x480 (at most
+    ingest.sfm_max_side), and the poses' K is the given K at the fit's size."""
+    scene = tmp_path / "scene"
+    r = subprocess.run([str(BIN / "dist-sim"), "scene=handheld", f"out={scene}", "shape.category=chair", "shape.seed=0",
+                        "shape.resolution=96", "scene.trajectory.frames=12", "scene.intrinsics.width=640",
+                        "scene.intrinsics.height=480", "scene.intrinsics.fx=600.0"], capture_output=True, text=True,
+                       timeout=300)
+    assert r.returncode == 0, r.stderr
+    work = tmp_path / "w"
+    for st in ("ingest", "poses"):
+        r = _cli(scene, f"workdir={work}", f"only={st}", "ingest.blur_reject=false")
+        assert r.returncode == 0, r.stderr[-2000:]
+    assert cv2.imread(str(work / "frames_sfm" / "000000.png")).shape == (480, 640, 3)
+    assert cv2.imread(str(work / "frames" / "000000.png")).shape == (240, 320, 3)
+    cams = json.loads((work / "cameras.json").read_text())
+    assert cams["source"] == "colmap" and (cams["width"], cams["height"]) == (320, 240) and len(cams["frames"]) >= 10
+    np.testing.assert_allclose(cams["K"], [300.0, 300.0, 160.0, 120.0], rtol=0, atol=1e-9)
+    r = _cli(scene, f"workdir={tmp_path / 'w2'}", "only=ingest", "ingest.sfm_max_side=320")
+    assert r.returncode == 0 and not (tmp_path / "w2" / "frames_sfm").exists()  # no larger copy: frames/ serves

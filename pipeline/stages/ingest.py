@@ -85,7 +85,7 @@ def _views_without_colour(cfg, workdir: Path, files: list[Path]) -> dict:
     size = (round(W * scale), round(H * scale))
     records = [{"name": p.stem, "source": f"{p.parent.name}/{p.name}", "index": i, "sharpness": None}
                for i, p in enumerate(files)]
-    write_frames(workdir, FrameIndex(size[0], size[1], [W, H], scale, "none", records, [], [p.stem for p in files]), [])
+    write_frames(workdir, FrameIndex(size[0], size[1], [W, H], scale, "none", records, [], [p.stem for p in files]), ())
     return {"frames": len(records), "rejected_blurry": 0, "size": [size[0], size[1]], "colour": False}
 
 
@@ -142,11 +142,20 @@ def _ingest(cfg, workdir: Path, kind: str, files: list[Path]) -> dict:
                                             f"(ingest.max_side={c.max_side}); both sides must be at least "
                                             f"{MIN_SIDE} pixels")
     records = [{"name": names[i], "source": sources[i], "index": i, "sharpness": round(sharp[i], 2)} for i in keep]
+    # COLMAP's features want more pixels than the fit: its own copy where that is larger.
+    sfm_scale = min(1.0, c.sfm_max_side / max(H, W)) if c.sfm_max_side else 1.0
+    sfm_size = (round(W * sfm_scale), round(H * sfm_scale))
+    if sfm_size[0] <= size[0]:
+        sfm_scale = None
+
+    def resized(img, s, to):
+        return cv2.resize(img, to, interpolation=cv2.INTER_AREA) if s != 1.0 else img
+
     # Pass 2: decode again and write the kept frames as they come.
-    images = ((name, cv2.resize(img, size, interpolation=cv2.INTER_AREA) if scale != 1.0 else img)
+    images = ((name, resized(img, scale, size), None if sfm_scale is None else resized(img, sfm_scale, sfm_size))
               for _, name, _, img in _frames(kind, files, workdir / "ingest.log", set(keep)))
     write_frames(workdir, FrameIndex(size[0], size[1], [W, H], scale, kind, records, [names[i] for i in rejected],
-                                     names), images)
+                                     names, sfm_scale), images)
     return {"frames": len(records), "rejected_blurry": len(rejected), "size": [size[0], size[1]]}
 
 
@@ -156,7 +165,8 @@ def frames_intact(workdir: Path) -> bool:
         index = read_frame_index(workdir)
     except InputError:
         return False
-    return not index.colour or all((workdir / "frames" / f"{n}.png").exists() for n in index.names)
+    dirs = ["frames"] + (["frames_sfm"] if index.sfm_scale else [])
+    return not index.colour or all((workdir / d / f"{n}.png").exists() for d in dirs for n in index.names)
 
 
 def run(cfg, workdir: Path, progress=None) -> StageResult:

@@ -71,8 +71,9 @@ def _model_poses(rec, names: list[str], scale: float):
     return poses
 
 
-def run_colmap(cfg, workdir: Path, names: list[str], size: tuple[int, int], K_known):
-    """pycolmap SfM on workdir/frames -> (poses by name, points [P, 3])."""
+def run_colmap(cfg, workdir: Path, names: list[str], size: tuple[int, int], K_known, images: str = "frames"):
+    """pycolmap SfM on the frames in ``workdir/images`` of ``size`` (W, H), with intrinsics
+    ``K_known`` [4] at that size or a guess -> (poses by name, K at that size; points [P, 3])."""
     import pycolmap
 
     col = workdir / "colmap"
@@ -102,14 +103,14 @@ def run_colmap(cfg, workdir: Path, names: list[str], size: tuple[int, int], K_kn
     verification = pycolmap.TwoViewGeometryOptions()
     verification.ransac.random_seed = int(cfg.seed)
     with native_output_to(col / "colmap.native.log"):
-        pycolmap.extract_features(db, workdir / "frames", camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
+        pycolmap.extract_features(db, workdir / images, camera_mode=pycolmap.CameraMode.SINGLE, reader_options=reader,
                                   extraction_options=extraction)
         if len(names) <= cfg.poses.exhaustive_max:
             pycolmap.match_exhaustive(db, matching_options=matching, verification_options=verification)
         else:
             pycolmap.match_sequential(db, matching_options=matching, verification_options=verification,
                                       pairing_options=pycolmap.SequentialPairingOptions(overlap=cfg.poses.overlap))
-        models = pycolmap.incremental_mapping(db, workdir / "frames", col / "sparse", options=opts)
+        models = pycolmap.incremental_mapping(db, workdir / images, col / "sparse", options=opts)
     if not models:
         raise InputError(workdir / "colmap", "COLMAP reconstructed no model (too little texture or overlap?)")
     rec = max(models.values(), key=lambda m: m.num_reg_images())
@@ -135,8 +136,12 @@ def _poses(cfg, workdir: Path, index, known: set[str]) -> dict:
             poses, source = from_nerfstudio(src / "transforms.json", known, scale), "nerfstudio"
         elif not index.colour:
             raise InputError(src, "no colour frames for COLMAP (depth or masks alone): give the poses in cameras.json")
-        else:
-            poses, pts = run_colmap(cfg, workdir, names, index.size, K_known)
+        else:  # on the larger frames ingest kept for features, if any; K scaled to and fro
+            f = index.sfm_scale / scale if index.sfm_scale else 1.0
+            size = tuple(round(v * index.sfm_scale) for v in index.source_size) if index.sfm_scale else index.size
+            poses, pts = run_colmap(cfg, workdir, names, size, None if K_known is None else K_known * f,
+                                    "frames_sfm" if index.sfm_scale else "frames")
+            poses = {n: (K / f, R, t) for n, (K, R, t) in poses.items()}
             source = "colmap"
     used = [n for n in names if n in poses]
     dropped = [n for n in names if n not in poses]
