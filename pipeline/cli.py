@@ -20,7 +20,7 @@ Common overrides: prior=chair (or prior_dir=<folder>)  optim.iters=200  optim.tr
   optim.start_candidates=24 (start from the best training code)  optim.w_miss=2
   optim.code_warmup=30 (the code's rate ramps up while the similarity settles)
   optim.refine_cameras=true (per-camera pose updates; export and evaluate use them)
-  threads=2 (torch threads; default every core this process may use)
+  threads=2 (torch threads; default 1; null: what a launcher leaves the job, else every core)
 Sweeps (Hydra multirun; a job's folder is named by the overrides that vary, and a rerun of a
 killed sweep finishes only what is missing):
   dist-recon VIDEO_DIR -m optim.iters=100,200 threads=1

@@ -104,8 +104,9 @@ class OptimConfig:
 
 @dataclass
 class ExportConfig:
-    resolution: int = 128
-    overlays: int = 6
+    resolution: int = 128  # marching cubes grid over the canonical cube
+    overlays: int = 6  # frames with the fit's silhouette drawn on them
+    colour_views: int = 12  # frames the vertex colours are taken from; 0: no colours
     tracer: TracerSection = field(default_factory=TracerSection)
 
 
@@ -121,7 +122,12 @@ class ReconConfig:
     workdir: str = MISSING  # configs/recon.yaml: outputs/<input folder name>
     prior_dir: Optional[str] = None  # a prior folder in DeepSDF's layout; overrides prior=<name>
     seed: int = 0
-    threads: Optional[int] = None  # torch threads; null: every core this process may use
+    # torch threads. 1 by default: on this busy 2-core machine a demo run at 2 threads beside
+    # other jobs had not finished optimize after 35 min (1 thread: 192 s), spinning intra-op
+    # threads lose the cores they wait for; and the thread count changes the sums, so a run
+    # resumed with another count would not end where it would have. null: what a launcher
+    # leaves the job (OMP_NUM_THREADS), else every core the process may use.
+    threads: Optional[int] = 1
     force: list[str] = field(default_factory=list)  # stages to rerun even when done, e.g. [optimize,export]
     only: Optional[str] = None  # run this one stage (its inputs must exist), e.g. export
     ingest: IngestConfig = field(default_factory=IngestConfig)
@@ -148,7 +154,7 @@ class ReconConfig:
                         ("poses.min_frames", 1), ("align.headings", 1), ("align.views", 1), ("align.image_side", 8),
                         ("optim.iters", 0), ("optim.views_per_step", 1), ("optim.rays_per_view", 0),
                         ("optim.image_side", 8), ("optim.ckpt_every", 1), ("optim.val_views", 1), ("optim.val_every", 1),
-                        ("optim.preview_every", 1), ("export.resolution", 8), ("export.overlays", 0),
+                        ("optim.preview_every", 1), ("export.resolution", 8), ("export.overlays", 0), ("export.colour_views", 0),
                         ("evaluate.n_points", 1)):
             section, name = key.split(".")
             if getattr(getattr(self, section), name) < lo:

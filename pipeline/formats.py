@@ -451,6 +451,29 @@ def write_result(workdir: Path, code: torch.Tensor, sim: Similarity, **extra) ->
     _write_fit(Path(workdir) / "optim" / "result.json", code, sim, extra)
 
 
+# -- meshes -----------------------------------------------------------------------------------
+
+def write_mesh(path: Path, verts: np.ndarray, faces: np.ndarray, colours: np.ndarray | None = None) -> None:
+    """A triangle mesh (verts [V, 3], faces [F, 3]) as PLY, with RGB uint8 vertex colours
+    [V, 3] when given."""
+    import trimesh
+
+    rgba = None if colours is None else np.concatenate([colours, np.full((len(colours), 1), 255, np.uint8)], 1)
+    trimesh.Trimesh(vertices=np.asarray(verts, np.float64), faces=np.asarray(faces, np.int64), vertex_colors=rgba,
+                    process=False).export(str(path))
+
+
+def read_mesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(verts [V, 3] float64, faces [F, 3] int64) of a mesh file."""
+    import trimesh
+
+    try:
+        m = trimesh.load(str(path), force="mesh")
+    except (OSError, ValueError) as e:
+        raise InputError(path, f"unreadable mesh ({e})") from None
+    return np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64).reshape(-1, 3)
+
+
 # -- reports ----------------------------------------------------------------------------------
 
 def read_report(workdir: Path) -> dict:

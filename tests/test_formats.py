@@ -126,3 +126,27 @@ def test_jpeg_masks_are_thresholded_at_half_range(tmp_path):
     assert (raw > 0).sum() > 1.02 * (m > 0).sum()  # the noise this guards against
     got = formats.read_mask(tmp_path / "m.jpg")
     assert abs(int(got.sum()) - int((m > 0).sum())) <= 0.01 * (m > 0).sum()
+
+
+def test_vertex_colours_come_from_the_frames_that_see_each_vertex(tmp_path):
+    """A camera at the origin looking along +z at a small square in front of a larger one:
+    vertices take the colour of the image half they project to; the larger square's centre,
+    hidden by the small one, stays grey."""
+    import cv2
+
+    from pipeline.stages.export import vertex_colours
+
+    img = np.zeros((64, 64, 3), np.uint8)
+    img[:, :32] = (0, 0, 255)  # BGR: the left half red
+    img[:, 32:] = (255, 0, 0)  # the right half blue
+    (tmp_path / "frames").mkdir()
+    cv2.imwrite(str(tmp_path / "frames" / "a.png"), img)
+    front = [[-0.2, -0.2, 2.0], [0.2, -0.2, 2.0], [0.2, 0.2, 2.0], [-0.2, 0.2, 2.0]]
+    back = [[-0.4, -0.4, 3.0], [0.4, -0.4, 3.0], [0.4, 0.4, 3.0], [-0.4, 0.4, 3.0], [0.0, 0.0, 3.0]]
+    verts = np.array(front + back)
+    faces = np.array([[0, 1, 2], [0, 2, 3], [4, 5, 8], [5, 6, 8], [6, 7, 8], [7, 4, 8]])
+    cams = dc.Camera(torch.tensor([[50.0, 50.0, 32.0, 32.0]]), torch.eye(3)[None], torch.zeros(1, 3), (64, 64))
+    rgb = vertex_colours(verts, faces, cams, ["a"], tmp_path, views=1)
+    left = verts[:, 0] < 0
+    assert (rgb[:8][left[:8]] == [255, 0, 0]).all() and (rgb[:8][~left[:8]] == [0, 0, 255]).all()
+    assert (rgb[8] == 128).all()  # hidden behind the small square

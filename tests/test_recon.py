@@ -57,8 +57,14 @@ def test_end_to_end_report_and_rerun_skips(scene, tmp_path):
     assert rep["poses_source"] == "given" and rep["frames_used"] == 8
     assert rep["chamfer_x1000"] is not None and np.isfinite(rep["chamfer_x1000"])
     assert all("seconds" in v for v in rep["stages"].values())
-    for f in ("mesh.ply", "mesh_canonical.ply", "report.md", "optim/log.csv", "init.json"):
+    for f in ("mesh.ply", "mesh_canonical.ply", "report.md", "optim/log.csv", "init.json", "report/curves.png",
+              "report/mesh_views.png"):
         assert (work / f).exists(), f
+    assert "report/mesh_views.png" in (work / "report.md").read_text()
+    import trimesh
+
+    rgb = trimesh.load(work / "mesh.ply", process=False).visual.vertex_colors[:, :3]
+    assert rep["stages"]["export"]["coloured"] and (rgb != 128).any(1).mean() > 0.5  # most vertices seen
     assert "Chamfer x1000" in r.stderr and "mesh.ply" in r.stderr
     res = json.loads((work / "optim" / "result.json").read_text())
     log = list(csv.DictReader(open(work / "optim" / "log.csv")))

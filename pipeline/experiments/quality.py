@@ -19,7 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import statistics
 import subprocess
 import sys
@@ -128,8 +127,6 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--work", default="outputs/quality")
     ap.add_argument("--out", default="docs/quality")
     a = ap.parse_args(argv[: argv.index("--")] if "--" in argv else argv)
-    if not any(o.startswith("threads=") for o in overrides):  # side-by-side jobs split the cores
-        overrides = [*overrides, f"threads={max(1, len(os.sched_getaffinity(0)) // max(1, a.jobs))}"]
     try:
         counts = shape_counts(a.categories, a.n)
     except ValueError as e:

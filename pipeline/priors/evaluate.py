@@ -35,31 +35,12 @@ from omegaconf import OmegaConf
 
 import dist_core as dc
 
+from ..pictures import shade
 from . import samples as sdf_samples
 from .config import EvalConfig, TrainApp
 from .load import decoder_mesh
 from .shapes.sources import missing_folders, resolve_sources
 from .fit import reconstruct
-
-
-def shade(verts: np.ndarray, faces: np.ndarray, size: int = 160) -> np.ndarray:
-    """A grey Lambert image [size, size] of a canonical mesh from the front-right-above."""
-    import open3d as o3d
-    import open3d.core as o3c
-
-    img = np.ones((size, size))
-    if len(faces) == 0:
-        return img
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3c.Tensor(verts.astype(np.float32)), o3c.Tensor(faces.astype(np.uint32)))
-    eye = np.array([1.6, 1.0, 2.2])
-    rays = scene.create_rays_pinhole(fov_deg=45, center=[0, 0, 0], eye=(eye / np.linalg.norm(eye) * 2.6).tolist(),
-                                     up=[0, 1, 0], width_px=size, height_px=size)
-    ans = scene.cast_rays(rays)
-    hit = np.isfinite(ans["t_hit"].numpy())
-    light = np.array([0.4, 0.8, 0.5]) / np.linalg.norm([0.4, 0.8, 0.5])
-    img = np.where(hit, 0.25 + 0.75 * np.abs(ans["primitive_normals"].numpy() @ light), 1.0)
-    return img[::-1]  # Open3D's first image row is the bottom one
 
 
 def render_seconds(dec: dc.Decoder, code: torch.Tensor, size: int = 128, repeats: int = 3) -> float:

@@ -16,12 +16,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import trimesh
 
 import dist_core as dc
 
 from ..errors import InputError
-from ..formats import CAMERAS, read_cameras, read_run_log, read_similarity, stage_cameras, write_report
+from ..formats import CAMERAS, read_cameras, read_mesh, read_run_log, read_similarity, stage_cameras, write_report
 from .contract import StageResult, done_summary
 
 NAME = "evaluate"
@@ -46,7 +45,7 @@ def _centres(cams: dc.Camera, names: list[str]) -> dict[str, np.ndarray]:
 
 
 def chamfer_vs_gt(workdir: Path, gt: Path, n_points: int, seed: int) -> dict:
-    est_world = trimesh.load(workdir / "mesh.ply", force="mesh")
+    est_verts, est_faces = read_mesh(workdir / "mesh.ply")
     est = _centres(*stage_cameras(workdir, refined=True))
     true_cams = read_cameras(gt / CAMERAS)
     true = _centres(true_cams.camera(), true_cams.names)
@@ -62,11 +61,11 @@ def chamfer_vs_gt(workdir: Path, gt: Path, n_points: int, seed: int) -> dict:
                                        f"at least 3 are needed to compare with the truth")
     resid = np.linalg.norm((s * A @ R.T + t) - B, axis=1)
     g = read_similarity(gt / "sim3.json")
-    v = (s * np.asarray(est_world.vertices) @ R.T + t - g.t) @ g.R / g.scale  # est world -> true world -> canonical
-    gt_mesh = trimesh.load(gt / "mesh_canonical.ply", force="mesh")
-    if len(est_world.faces) == 0:
+    v = (s * est_verts @ R.T + t - g.t) @ g.R / g.scale  # est world -> true world -> canonical
+    gt_verts, gt_faces = read_mesh(gt / "mesh_canonical.ply")
+    if len(est_faces) == 0:
         return {"chamfer_x1000": None, "camera_centre_rmse": float(np.sqrt((resid ** 2).mean())), "note": "empty mesh"}
-    cd = dc.chamfer_meshes(v, np.asarray(est_world.faces), np.asarray(gt_mesh.vertices), np.asarray(gt_mesh.faces),
+    cd = dc.chamfer_meshes(v, est_faces, gt_verts, gt_faces,
                            n_points=n_points, seed=seed)
     scene_scale = float(np.linalg.norm(B - B.mean(0), axis=1).mean()) or float(np.linalg.norm(B, axis=1).mean())
     return {"chamfer_x1000": 1000 * cd, "camera_centre_rmse": float(np.sqrt((resid ** 2).mean())),
@@ -74,7 +73,7 @@ def chamfer_vs_gt(workdir: Path, gt: Path, n_points: int, seed: int) -> dict:
             "cameras_compared": len(common), "umeyama_scale": s}
 
 
-def _markdown(cfg, report: dict, metrics: dict) -> str:
+def _markdown(cfg, report: dict, metrics: dict, workdir: Path, pictures: list[Path]) -> str:
     lines = ["# dist-recon report", "", f"input: `{cfg.input}`  prior: `{cfg.prior_ref}`", "",
              f"- Chamfer x1000 (canonical, vs gt): {_fmt(report['chamfer_x1000'])}",
              f"- camera-centre RMSE after similarity fit: {_fmt(metrics.get('camera_centre_rmse'))}",
@@ -83,13 +82,47 @@ def _markdown(cfg, report: dict, metrics: dict) -> str:
     for s, v in report["stages"].items():
         extra = ", ".join(f"{k}={json.dumps(x)}" for k, x in v.items() if k not in ("seconds", "skipped"))
         lines.append(f"| {s} | {v['seconds']}{' (done before)' if v['skipped'] else ''} | {extra} |")
-    lines += ["", "Overlays: `overlays/` (green: rendered silhouette, red: mask outline); previews: `optim/previews/`."]
+    for w in (w for v in report["stages"].values() for w in v.get("warnings", [])):
+        lines.insert(lines.index("| stage | seconds | summary |") - 1, f"- warning: {w}")
+    lines += ["", "## Pictures", ""]
+    lines += [f"![{p.stem}]({p.relative_to(workdir)})" for p in pictures]
+    lines += ["", "Overlays (green: the fit's silhouette, red: the mask's outline), the loss and silhouette IoU "
+              "per step, and the mesh (canonical frame) from three sides. Previews during the fit: "
+              "`optim/previews/`."]
     return "\n".join(lines) + "\n"
 
 
+def _pictures(workdir: Path) -> list[Path]:
+    """report/: the fit's curves and three views of the mesh, plus the export's overlays."""
+    import csv
+
+    import cv2
+
+    from ..pictures import BACK_LEFT, FRONT_RIGHT, SIDE, fit_curves, shade
+
+    out = workdir / "report"
+    out.mkdir(exist_ok=True)
+    made = sorted((workdir / "overlays").glob("*.png"))[:3]
+    log = workdir / "optim" / "log.csv"
+    if log.exists():
+        with open(log, newline="") as f:
+            rows = list(csv.DictReader(f))
+        if rows:
+            fit_curves(rows, out / "curves.png")
+            made.append(out / "curves.png")
+    mesh = workdir / "mesh_canonical.ply"
+    if mesh.exists():
+        v, f = read_mesh(mesh)
+        views = np.concatenate([shade(v, f, 200, eye) for eye in (FRONT_RIGHT, BACK_LEFT, SIDE)], 1)
+        cv2.imwrite(str(out / "mesh_views.png"), np.clip(views * 255, 0, 255).astype(np.uint8))
+        made.append(out / "mesh_views.png")
+    return made
+
+
 def run(cfg, workdir: Path, progress=None) -> StageResult:
-    """Reads ``mesh.ply``, the (refined) cameras, every stage's done marker, ``run.json`` and
-    the input's ``gt/``; writes ``report.json`` and ``report.md``."""
+    """Reads ``mesh.ply``, the (refined) cameras, every stage's done marker, ``run.json``,
+    ``optim/log.csv``, ``overlays/`` and the input's ``gt/``; writes ``report.json``,
+    ``report.md`` and its pictures in ``report/``."""
     from . import REGISTRY  # the stages before this one, in order
 
     t0 = time.perf_counter()
@@ -115,7 +148,7 @@ def run(cfg, workdir: Path, progress=None) -> StageResult:
         "mesh": str(workdir / "mesh.ply"),
         "threads": torch.get_num_threads(),
     }
-    write_report(workdir, report, _markdown(cfg, report, metrics))
+    write_report(workdir, report, _markdown(cfg, report, metrics, workdir, _pictures(workdir)))
     return StageResult(NAME, {"chamfer_x1000": report["chamfer_x1000"]}, True, time.perf_counter() - t0)
 
 

@@ -1,8 +1,9 @@
-"""Stage ``export``: the fitted shape as meshes, and overlays of its silhouette on the frames.
+"""Stage ``export``: the fitted shape as coloured meshes, and overlays of its silhouette on the frames.
 
 Marching cubes of the prior at the fitted code over the canonical cube [-1, 1]^3 ->
 ``mesh_canonical.ply``; the same mesh through the fitted similarity -> ``mesh.ply`` (world
-frame of ``cameras.json``); ``overlays/<frame>.png``: each frame with the rendered silhouette
+frame of ``cameras.json``), both with vertex colours from the frames that see each vertex
+(``export.colour_views`` of them); ``overlays/<frame>.png``: each frame with the rendered silhouette
 (green) and the observed mask's outline (red), seen by the refined cameras where optimize
 refined them.
 """
@@ -11,11 +12,12 @@ from __future__ import annotations
 from pathlib import Path
 
 import cv2
+import numpy as np
 import torch
 
 import dist_core as dc
 
-from ..formats import read_result, stage_cameras
+from ..formats import read_frame, read_frame_index, read_result, stage_cameras, write_mesh
 from ..priors.load import decoder_mesh, load_prior
 from .contract import StageResult, cached, done_key, settings_hash
 from .observe import observations
@@ -25,15 +27,54 @@ NAME = "export"
 KEY_FIGURE = "faces"
 
 
+def vertex_colours(world: np.ndarray, faces: np.ndarray, cams: dc.Camera, names: list[str], workdir: Path,
+                   views: int) -> np.ndarray:
+    """RGB uint8 [V, 3] of the world-frame mesh's vertices [V, 3]: the mean colour of the
+    frames (``views`` of them, spread over the sequence) in which a vertex is visible, by a ray
+    cast from the camera to the vertex that meets no other surface first; grey where none
+    sees it."""
+    import open3d as o3d
+    import open3d.core as o3c
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3c.Tensor(world.astype(np.float32)), o3c.Tensor(faces.astype(np.uint32)))
+    H, W = cams.size
+    total, seen = np.zeros((len(world), 3)), np.zeros(len(world))
+    for i in spread(cams.B, views):
+        cam = cams[[int(i)]]
+        uv, z = cam.project(torch.tensor(world, dtype=cam.K.dtype)[None])
+        uv, z = uv[0].double().numpy(), z[0].double().numpy()
+        centre = cam.centers[0].double().numpy()
+        ray = world - centre
+        dist = np.linalg.norm(ray, axis=1)
+        hit = scene.cast_rays(o3c.Tensor(np.concatenate([np.broadcast_to(centre, ray.shape), ray / dist[:, None]],
+                                                         1).astype(np.float32)))["t_hit"].numpy()
+        # Float32 ray casting: a vertex's own surface is met within a few 1e-4 of its distance.
+        visible = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H) \
+            & (hit >= dist * (1 - 2e-3))
+        img = read_frame(workdir, names[i], rgb=True).astype(np.float32)
+        # Pixel centres at +0.5 (docs/conventions.md): remap samples at integer positions.
+        px = cv2.remap(img, (uv[:, 0] - 0.5).astype(np.float32)[:, None], (uv[:, 1] - 0.5).astype(np.float32)[:, None],
+                       cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)[:, 0]
+        total[visible] += px[visible]
+        seen[visible] += 1
+    out = np.full((len(world), 3), 128.0)
+    out[seen > 0] = total[seen > 0] / seen[seen > 0, None]
+    return np.clip(np.rint(out), 0, 255).astype(np.uint8)
+
+
 def _export(cfg, workdir: Path) -> dict:
     fit = read_result(workdir)
     dec, sim = load_prior(cfg.prior_ref), fit.sim.sim3()
     verts, faces = decoder_mesh(dec, fit.code, cfg.export.resolution)  # as the prior's own report meshes
-    dc.export_mesh(workdir / "mesh_canonical.ply", verts, faces)
     with torch.no_grad():
         world = sim.apply(torch.tensor(verts, dtype=torch.float32)).numpy()
-    dc.export_mesh(workdir / "mesh.ply", world, faces)
     cams, names = stage_cameras(workdir, refined=True, dtype=torch.float32)
+    colours = None
+    if read_frame_index(workdir).colour and cfg.export.colour_views and len(faces):
+        colours = vertex_colours(world, faces, cams, names, workdir, cfg.export.colour_views)
+    write_mesh(workdir / "mesh_canonical.ply", verts, faces, colours)
+    write_mesh(workdir / "mesh.ply", world, faces, colours)
     masks, _ = observations(workdir)
     sel = spread(cams.B, cfg.export.overlays)
     wf = dc.SimilarityField(dec.bind(fit.code), sim)
@@ -43,7 +84,8 @@ def _export(cfg, workdir: Path) -> dict:
         hit = silhouettes(wf, cams[[int(i)]], rcfg)[0].numpy()
         cv2.imwrite(str(workdir / "overlays" / f"{names[i]}.png"),
                     overlay(backdrop(workdir, names[i]), hit, None if masks is None else masks[i]))
-    return {"vertices": int(len(verts)), "faces": int(len(faces)), "overlays": int(len(sel))}
+    return {"vertices": int(len(verts)), "faces": int(len(faces)), "overlays": int(len(sel)),
+            "coloured": colours is not None}
 
 
 def run(cfg, workdir: Path, progress=None) -> StageResult:
