@@ -28,6 +28,8 @@ test-all: setup
 bench: setup
 	$(VENV)/bin/dist-bench renderer --out bench_out
 	$(VENV)/bin/dist-bench silhouette --out bench_out
+	$(VENV)/bin/dist-bench backward --out bench_out
+	$(VENV)/bin/dist-bench meshing --out bench_out
 
 demo: setup
 	@if [ -f models/chair/specs.json ]; then \

@@ -49,6 +49,11 @@ NETWORK_ARCH = "deep_sdf_decoder"
 # Chunk of points per decoder pass: CPU matmul throughput drops once activations
 # ([chunk, 512] per layer) fall out of cache, so very large batches are split.
 DEFAULT_CHUNK = 8192
+# The bf16 marching copy's chunk: [2048, 512] bf16 activations fit a 2 MiB L2 (8192: 22% slower
+# on the fitted 8x512 decoder).
+LOW_PRECISION_CHUNK = 2048
+# oneDNN's fused linear + pointwise op (CPU builds with mkldnn).
+_HAS_FUSED_LINEAR = torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")
 
 # Keyword defaults of the official ``Decoder.__init__``; a specs.json that omits a key means
 # these, NOT the paper values that ``DecoderSpec()`` defaults to.
@@ -462,9 +467,9 @@ class MarchingDecoderField(Field):
         super().__init__()
         dec = field.decoder
         self.spec = dec.spec
-        self.chunk_size = field.chunk_size
         self.dtype = dtype
         low = dtype.is_floating_point and dtype.itemsize < 4
+        self.chunk_size = min(field.chunk_size, LOW_PRECISION_CHUNK) if low else field.chunk_size
         self.out_dtype = torch.float32 if low else dtype
         n = self.spec.num_linear
         self._meta: list[tuple[bool, bool, bool]] = []  # (has Wh, has Wx, has LayerNorm)
@@ -494,11 +499,17 @@ class MarchingDecoderField(Field):
         s = self.spec
         n = s.num_linear
         points = points.to(self.out_dtype)
+        # bf16 on CPU: oneDNN's fused matmul + bias + relu (same values as addmm then relu_,
+        # checked in the tests); the separate relu was 20% of the march's decoder time.
+        fuse = self.dtype == torch.bfloat16 and points.device.type == "cpu" and _HAS_FUSED_LINEAR
         out = []
         for x in points.split(self.chunk_size):
             h = None
             for l, (has_h, has_x, has_ln) in enumerate(self._meta):
                 b = getattr(self, f"b{l}")
+                if fuse and has_h and not has_x and not has_ln and l < n - 1:
+                    h = torch.ops.mkldnn._linear_pointwise(h, getattr(self, f"wh{l}"), b, "relu", [], "")
+                    continue
                 if has_x:
                     b = torch.addmm(b, x, getattr(self, f"wx{l}").t())  # float32 [C, out]
                 if not has_h:
@@ -508,8 +519,9 @@ class MarchingDecoderField(Field):
                     hh = h.to(Wh.dtype)
                     if b.dtype == Wh.dtype:
                         y = torch.addmm(b, hh, Wh.t())
-                    else:  # low-precision matmul + float32 [C, out] xyz part / bias
-                        y = torch.add(b, torch.mm(hh, Wh.t()))  # promotes to float32
+                    else:  # low-precision matmul + float32 [C, out] xyz part / bias; the explicit
+                        # cast: a mixed-dtype add is 2.7x slower on CPU (same values)
+                        y = torch.mm(hh, Wh.t()).to(b.dtype).add_(b)
                 if l == n - 1:
                     h = torch.tanh(y) if s.use_tanh else y
                     break
@@ -517,6 +529,6 @@ class MarchingDecoderField(Field):
                     y = F.layer_norm(y.to(self.out_dtype), y.shape[-1:],
                                      getattr(self, f"lnw{l}"), getattr(self, f"lnb{l}"),
                                      self._ln_eps[l])
-                h = y.relu_().to(self.dtype)
+                h = y.to(self.dtype).relu_()  # relu commutes with the rounding: same values
             out.append(torch.tanh(h.to(self.out_dtype)).squeeze(-1))
         return torch.cat(out) if len(out) != 1 else out[0]

@@ -9,26 +9,30 @@ maps skimage's index-space vertices back with exactly the same formula (DeepSDF'
 reference code divided indices by ``resolution`` instead, shifting meshes by up to one
 voxel).
 
-Empty-space skipping (``skip_empty=True``) walks an octree of index blocks from coarse to
-fine. A block is skipped when the field value at its centre ``c`` satisfies
+Empty-space skipping (``skip_empty=True``) refines lattices of the grid from coarse to fine
+(strides 2^k, ..., 2, 1) and evaluates only the grid points whose sign it cannot prove. A
+value ``f(c)`` with ``L`` the Lipschitz bound (1 for a true distance field) proves every grid
+point ``p`` within ``r(c) = |f(c) - level| / L`` (index units, less a float margin) to have
+the sign of ``f(c) - level``, with the weaker bound ``r(c) - |p - c|`` of its own. A new point
+of a lattice takes the best bound its enclosing cell of the coarser lattice gives (the cell's
+corners are equidistant from it); it is evaluated only where that proves nothing. So every
+grid point ends either evaluated or with a proven sign, filled with the value ``level +- L * r``
+(nonzero, the right sign). A last pass evaluates every corner of every cell whose corners'
+signs differ (the cells that emit triangles) that is not evaluated yet.
 
-    |f(c) - level| > L * (half_diag + sqrt(3) * voxel)  (+ a tiny float margin)
-
-where ``half_diag`` is the largest distance from ``c`` to a grid point of the block and
-``L`` the Lipschitz bound (1 for a true distance field). Then every grid point of the
-block, *and every corner of any cell containing one of them* (cell diagonal
-``sqrt(3) * voxel``), has the sign of ``f(c) - level``: no marching-cubes cell that contains
-a skipped point has a sign change, so such cells emit nothing, and the cells that do emit
-triangles see only genuinely evaluated values (Lewiner's ambiguity tests use only a cell's
-own corners). Skipped points are filled with the sign-correct bound
-``f(c) - sign(f(c) - level) * L * half_diag``. For a field that satisfies the bound, and
-evaluates each point independently of its batch, the mesh is therefore identical, array
-for array, to the dense one. DeepSDF decoders are only approximately 1-Lipschitz (at best
-within the training clamp, and a matmul may round differently per batch size): pass a
-larger ``lipschitz`` to be conservative, or ``skip_empty=False`` for the reference.
+Then the cells with a sign change see only evaluated values, and every other cell has the
+same signs as in the dense volume and emits nothing (Lewiner's ambiguity tests use only a
+cell's own corners): for a field that satisfies the bound, and evaluates each point
+independently of its batch, the mesh is identical, array for array, to the dense one. Matmul
+kernels round the rows of a short or ragged batch differently (measured on CPU with
+DeepSDF decoders), so every field call is padded to a multiple of ``_ROWS`` points by
+repeating its last point. DeepSDF decoders are only approximately 1-Lipschitz (at best within
+the training clamp): pass a larger ``lipschitz`` to be conservative, or ``skip_empty=False``
+for the reference.
 """
 from __future__ import annotations
 
+import itertools
 import math
 import warnings
 from os import PathLike
@@ -45,17 +49,17 @@ __all__ = [
 ]
 
 FieldFn = Callable[[torch.Tensor], torch.Tensor]
+_ROWS = 64  # field calls are padded to a multiple of this many points
 
 
 def _new_stats(resolution: int) -> dict:
     """Stats dict returned with ``return_stats=True``.
 
-    queries: points passed to the field (octree block centres included).
+    queries: grid points evaluated (each once; the batch padding is not counted).
     dense_queries: ``resolution ** 3``, the dense grid's cost.
-    evaluated: grid points actually evaluated (``queries`` minus block centres).
-    blocks_skipped: octree blocks (of any size) proven free of the surface.
+    completed: of ``queries``, the corners of sign-changing cells evaluated by the last pass.
     """
-    return {"queries": 0, "dense_queries": int(resolution) ** 3, "evaluated": 0, "blocks_skipped": 0}
+    return {"queries": 0, "dense_queries": int(resolution) ** 3, "completed": 0}
 
 
 def _bounds(bounds) -> tuple[float, float]:
@@ -101,21 +105,20 @@ class _Evaluator:
         n = int(idx3.shape[0])
         out = np.empty(n, dtype=np.float64)
         for s in range(0, n, self.chunk):
-            # Always a fresh C-contiguous [n, 3] batch: some kernels (e.g. torch.norm over
-            # dim 1) round differently for other memory layouts, and dense and sparse grids
-            # must see bitwise-identical values at the same points.
-            pts = (
-                self.world(idx3[s : s + self.chunk])
-                .to(device=self.device, dtype=self.dtype)
-                .contiguous()
-            )
-            val = self.field(pts)
-            val = val.reshape(-1)
+            # Always a fresh C-contiguous [m, 3] batch, m a multiple of _ROWS: some kernels
+            # (torch.norm over dim 1, matmuls on ragged batches) round differently for other
+            # layouts and sizes, and dense and sparse grids must see bitwise-identical values.
+            pts = self.world(idx3[s : s + self.chunk]).to(device=self.device, dtype=self.dtype)
+            m = pts.shape[0]
+            pad = -m % _ROWS
+            if pad:
+                pts = torch.cat([pts, pts[-1:].expand(pad, 3)])
+            val = self.field(pts.contiguous()).reshape(-1)
             if val.shape[0] != pts.shape[0]:
                 raise ValueError(
                     f"field returned {tuple(val.shape)} values for {pts.shape[0]} points"
                 )
-            out[s : s + pts.shape[0]] = val.detach().to("cpu", torch.float64).numpy()
+            out[s : s + m] = val[:m].detach().to("cpu", torch.float64).numpy()
         self.queries += n
         return out
 
@@ -138,69 +141,92 @@ def _dense_volume(ev: _Evaluator) -> np.ndarray:
     return vol.reshape(R, R, R)
 
 
-def _block_geometry(b: np.ndarray, size: int, R: int):
-    """Blocks with integer coords b [N, 3] of edge ``size`` (grid points), clipped to R.
+def _lattice_step(srad: np.ndarray, h: int) -> np.ndarray:
+    """Bounds on the lattice of stride ``h`` from the lattice of stride ``2h`` [m, m, m].
 
-    Returns centre index coordinates [N, 3] and half diagonals [N] (index units).
-    """
-    start = b * size
-    n = np.minimum(size, R - start)  # points per axis, >= 1
-    centre = start + (n - 1) / 2.0
-    half_diag = np.sqrt((((n - 1) / 2.0) ** 2).sum(axis=1))
-    return centre, half_diag
+    srad holds signed sign-proof radii (index units; 0: nothing proven). Returns the
+    [2m-1]^3 array: the old points as they are, each new point the best bound of the corners
+    of its enclosing coarse cell (all at the same distance ``h * sqrt(k)`` from it, k the
+    number of axes along which it is new)."""
+    m = srad.shape[0]
+    out = np.zeros((2 * m - 1,) * 3, dtype=np.float32)
+    out[::2, ::2, ::2] = srad
+    for off in itertools.product((0, 1), repeat=3):
+        k = sum(off)
+        if not k:
+            continue
+        # Per axis: both neighbours (new along it) or the point itself (old along it).
+        axes = [((slice(0, m - 1), slice(1, m)) if o else (slice(0, m),)) for o in off]
+        corners = [srad[c] for c in itertools.product(*axes)]
+        d = h * math.sqrt(k)
+        pos = np.maximum.reduce(corners) - d
+        neg = -np.minimum.reduce(corners) - d
+        out[tuple(slice(o, None, 2) for o in off)] = np.where(pos > 0, pos, np.where(neg > 0, -neg, 0))
+    return out
 
 
-def _upsample(a: np.ndarray, factor: int, n: int) -> np.ndarray:
-    """Repeat every cell ``factor`` times per axis, cropped to ``n`` per axis."""
-    if factor > 1:
-        a = np.repeat(np.repeat(np.repeat(a, factor, 0), factor, 1), factor, 2)
-    return a[:n, :n, :n]
-
-
-def _sparse_volume(ev: _Evaluator, level: float, leaf: int, lipschitz: float, stats):
-    """Octree empty-space skipping; returns the [R, R, R] float32 volume."""
+def _sparse_volume(ev: _Evaluator, level: float, lipschitz: float, trust: float, stats):
+    """Lattice refinement with sign proofs (module docstring); returns the [R, R, R] float32
+    volume."""
     R = ev.R
-    leaf = max(1, int(leaf))
-    # Top blocks: the coarsest power-of-two multiple of `leaf` giving >= 4 blocks per axis.
-    top = leaf
-    while -(-R // (top * 2)) >= 4:
-        top *= 2
-    nb = -(-R // top)
-    active = np.ones((nb,) * 3, dtype=bool)  # blocks not yet proven surface-free
-    fill = np.full((nb,) * 3, np.nan, dtype=np.float32)  # values for skipped blocks
-    size = top
-    margin_extra = math.sqrt(3.0)  # any MC cell containing a skipped point stays sign-constant
+    # Top stride: the coarsest power of two with at least 4 cells per axis. The lattices
+    # cover indices 0 .. (n - 1) * stride >= R - 1; points past R - 1 are never evaluated.
+    S = 1
+    while (R - 1) // (2 * S) >= 4:
+        S *= 2
+    n = -(-(R - 1) // S) + 1
+    unit = lipschitz * ev.voxel * (1.0 + 1e-3)  # |f - level| per index unit of proof
     slack = 1e-5 * max(1.0, abs(ev.lo), abs(ev.lo + (R - 1) * ev.voxel))  # float rounding
-    while size > leaf:
-        b = np.argwhere(active)
-        if b.shape[0] == 0:
-            break
-        centre, half_diag = _block_geometry(b, size, R)
-        vals = ev(torch.from_numpy(centre)) - level
-        bound = lipschitz * (half_diag + margin_extra) * ev.voxel * (1.0 + 1e-3) + slack
-        skip = np.abs(vals) > bound
-        stats["blocks_skipped"] += int(skip.sum())
-        if skip.any():
-            bs = b[skip]
-            # Sign-correct lower bound on |f - level| over the block.
-            v = vals[skip]
-            fill[bs[:, 0], bs[:, 1], bs[:, 2]] = (
-                v - np.sign(v) * lipschitz * half_diag[skip] * ev.voxel + level
-            )
-            active[bs[:, 0], bs[:, 1], bs[:, 2]] = False
-        # Refine: every block becomes 8 children of half the size.
-        nb = -(-R // (size // 2))
-        active = _upsample(active, 2, nb)
-        fill = _upsample(fill, 2, nb)
-        size //= 2
 
-    vol = np.ascontiguousarray(_upsample(fill, size, R))
-    # Every grid point of a block still active is evaluated (lexicographic order).
-    idx = np.argwhere(_upsample(active, size, R))
-    if idx.shape[0]:
-        vol[idx[:, 0], idx[:, 1], idx[:, 2]] = ev(torch.from_numpy(idx))
-    stats["evaluated"] = int(idx.shape[0])
-    return vol  # NaN only where the field itself returned NaN (rejected by the caller)
+    def evaluate(mask: np.ndarray, stride: int, val, srad, exact) -> None:
+        idx = np.argwhere(mask)
+        if not idx.shape[0]:
+            return
+        f = ev(torch.from_numpy(idx * stride))
+        i, j, k = idx.T
+        val[i, j, k] = f
+        srad[i, j, k] = np.sign(f - level) * np.maximum(np.minimum(np.abs(f - level), trust) - slack, 0.0) / unit
+        exact[i, j, k] = True
+
+    def real(m: int, stride: int) -> np.ndarray:
+        ok = np.arange(m) * stride <= R - 1
+        return ok[:, None, None] & ok[None, :, None] & ok[None, None, :]
+
+    srad = np.zeros((n,) * 3, dtype=np.float32)
+    val = np.zeros((n,) * 3, dtype=np.float32)
+    exact = np.zeros((n,) * 3, dtype=bool)
+    evaluate(real(n, S), S, val, srad, exact)
+    h = S
+    while h > 1:
+        h //= 2
+        srad = _lattice_step(srad, h)
+        m = srad.shape[0]
+        val2 = np.zeros((m,) * 3, dtype=np.float32)
+        val2[::2, ::2, ::2] = val
+        exact2 = np.zeros((m,) * 3, dtype=bool)
+        exact2[::2, ::2, ::2] = exact
+        val, exact = val2, exact2
+        # Only unproven signs are evaluated, on every lattice: also evaluating coarse points
+        # whose bound was too weak to prove their children's signs cost 2.3x the queries on
+        # a DeepSDF decoder at 128^3 (its |f| saturates at the clamp, so exact coarse values
+        # prove little more), and 0.85x to 0.9x on the analytic chair.
+        evaluate((srad == 0) & ~exact & real(m, h), h, val, srad, exact)
+
+    vol = np.where(exact, val, level + srad * unit)[:R, :R, :R]
+    exact = exact[:R, :R, :R]
+    # Corners of the cells whose signs differ (the cells that emit triangles) get values.
+    above, below = vol > level, vol < level
+    cell = lambda a: [a[i : R - 1 + i, j : R - 1 + j, k : R - 1 + k]  # noqa: E731
+                      for i, j, k in itertools.product((0, 1), repeat=3)]
+    mixed = ~(np.logical_and.reduce(cell(above)) | np.logical_and.reduce(cell(below)))
+    corner = np.zeros((R,) * 3, dtype=bool)
+    for c in cell(corner):
+        c |= mixed
+    before = ev.queries
+    srad0 = np.zeros_like(vol)
+    evaluate(corner & ~exact, 1, vol, srad0, exact)
+    stats["completed"] = ev.queries - before
+    return vol
 
 
 def marching_cubes(
@@ -214,8 +240,8 @@ def marching_cubes(
     dtype: torch.dtype = torch.float32,
     *,
     return_stats: bool = False,
-    block: int = 1,
     lipschitz: float = 1.0,
+    trust: float = math.inf,
 ):
     """Extract the ``level`` iso-surface of ``field`` over the cube ``[lo, hi]^3``.
 
@@ -229,12 +255,13 @@ def marching_cubes(
             to the dense one for any field with Lipschitz constant <= ``lipschitz``.
         device, dtype: where / in which precision query points are made (``device=None``:
             the field's parameter device, else CPU).
-        return_stats: also return a stats dict: ``{"queries", "dense_queries", "evaluated",
-            "blocks_skipped"}`` (``queries`` = points passed to the field).
-        block: leaf block edge (grid points, power-of-two steps above it) of the octree: the
-            finest blocks whose centres are tested have edge ``2 * block``; every point of
-            a surviving leaf block is evaluated. 1 (default) needs the fewest queries.
-        lipschitz: Lipschitz bound assumed by the skipping test.
+        return_stats: also return a stats dict: ``{"queries", "dense_queries", "completed"}``
+            (``queries`` = grid points passed to the field).
+        lipschitz: Lipschitz bound assumed by the sign proofs.
+        trust: the largest ``|f - level|`` taken as a distance bound. A DeepSDF decoder is
+            trained on distances clamped to 0.1 and is no distance beyond: the shipped 6x192
+            chair prior has ``|grad f|`` up to 85 where ``f`` is 0.3 to 0.6, and without this
+            cap its sparse mesh at 128^3 lost 40% of the dense one's faces. Pass the clamp.
 
     Returns:
         ``(verts [V, 3] float64 world coords, faces [F, 3] int64)``, faces wound so normals
@@ -249,6 +276,8 @@ def marching_cubes(
         raise ValueError("resolution must be >= 2")
     if not lipschitz > 0:
         raise ValueError("lipschitz must be > 0")
+    if not trust > 0:
+        raise ValueError("trust must be > 0")
     lo, hi = _bounds(bounds)
     voxel = (hi - lo) / (R - 1)
     level = float(level)
@@ -258,10 +287,9 @@ def marching_cubes(
 
     with torch.no_grad():
         if skip_empty:
-            vol = _sparse_volume(ev, level, block, float(lipschitz), stats)
+            vol = _sparse_volume(ev, level, float(lipschitz), float(trust), stats)
         else:
             vol = _dense_volume(ev)
-            stats["evaluated"] = R**3
     stats["queries"] = ev.queries
 
     verts = np.zeros((0, 3), dtype=np.float64)

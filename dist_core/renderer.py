@@ -138,10 +138,25 @@ def render(field, cams: Camera, cfg: TracerConfig | None = None, uv: torch.Tenso
 
         m = (~hit).nonzero()[:, 0]
         if m.numel():
-            if silhouette:
+            if silhouette and not want_grad:
+                # Without a graph the march's own value stands where the ray sampled its
+                # minimum itself (no query): re-evaluating every miss in float32 was 57% of a
+                # 512 px frame of the fitted 8x512 decoder. The rest (a coarse-to-fine parent's
+                # sample stands in, or none: outside the bounding sphere) are evaluated on their
+                # own ray, with the marching field.
+                own = res.own_min[m]
+                min_sdf = min_sdf.index_put((m[own],), res.f_min[m[own]].to(dtype))
+                u = m[~own]
+                if u.numel():
+                    with torch.no_grad():
+                        F = marching(field, resolve_march_dtype(cfg, o.device))
+                        ms, n = _miss_sdf(F, o[u], d[u], res.t_min[u].to(dtype), cfg)
+                    queries += n
+                    min_sdf = min_sdf.index_put((u,), ms)
+            elif silhouette:
                 ms, n = _miss_sdf(field, o[m], d[m], res.t_min[m].to(dtype), cfg)
                 queries += n
-                min_sdf = min_sdf.index_put((m,), ms if want_grad else ms.detach())
+                min_sdf = min_sdf.index_put((m,), ms)
             else:
                 min_sdf = min_sdf.index_put((m,), res.abs_min[m].to(dtype))
 

@@ -51,6 +51,7 @@ class MarchConfig:
     march_dtype: str = "float32"  # "float32", "bfloat16" or "auto" (bf16 where fast)
     coarse_threshold: float = 1e-3  # a bf16 march hands rays to float32 this close to a surface
     finish_steps: int = 25  # float32 steps after a bf16 march
+    finish_secant: bool = False  # aim those steps past the root their last two samples predict
     chunk: int = 1 << 16  # points per field call in the march
 
     @classmethod
@@ -80,6 +81,13 @@ _PRESETS: dict[str, MarchConfig] = {
         dynamic=True, aggressive=1.5, c2f_scales=(16, 8, 4, 2, 1), c2f_steps=(4, 3, 3, 2),
         march_dtype="auto", **_PAPER,
     ),
+    # fast with a secant-aimed float32 finish (``_polish``): fewer queries and a smaller p99
+    # against the reference, but the demo reconstruction's Chamfer x1000 was 0.960 with it
+    # (0.933 without; target <= 0.95), so it is not the default.
+    "fast-secant": MarchConfig(
+        dynamic=True, aggressive=1.5, c2f_scales=(16, 8, 4, 2, 1), c2f_steps=(4, 3, 3, 2),
+        march_dtype="auto", finish_secant=True, **_PAPER,
+    ),
     # Converged reference for accuracy measurements: plain steps, tight threshold.
     "reference": MarchConfig(dynamic=True, aggressive=1.0, max_steps=1000, threshold=1e-6, bound_radius=1.0, clamp=0.1),
 }
@@ -93,6 +101,8 @@ class TraceResult:
     hit: torch.Tensor  # bool
     t_min: torch.Tensor  # t of the smallest |f| seen (silhouette)
     abs_min: torch.Tensor  # that smallest |f|
+    f_min: torch.Tensor  # that f, signed
+    own_min: torch.Tensor  # bool: sampled on this ray (not a coarse-to-fine parent's stand-in)
     buf_t: torch.Tensor | None  # [N, K] t of the K samples with smallest |f| (dist gradient)
     buf_f: torch.Tensor | None  # [N, K] their |f|; inf marks unused slots
     queries: int
@@ -132,9 +142,12 @@ class _Rays:
         self.f_hi = torch.zeros(N, **f32)
         self.side = torch.zeros(N, dtype=torch.int8, device=dev)  # Illinois: last end replaced
         self.safe = torch.zeros(N, **f32)  # guaranteed-free part of the last step
+        self.gap = torch.zeros(N, **f32)  # the rest of the last step, not yet proven free
         self.pending = torch.zeros(N, dtype=torch.bool, device=dev)  # last step was aggressive
         self.t_min = t_start.clone()
         self.abs_min = torch.full((N,), math.inf, **f32)
+        self.f_min = torch.zeros(N, **f32)
+        self.own_min = torch.zeros(N, dtype=torch.bool, device=dev)
         # Coarse-to-fine: the child rays of this ray are free of surface up to t_cs (see
         # _step); lat is their angular offset from this ray, None at the finest scale.
         self.t_cs = t_start.clone()
@@ -144,7 +157,7 @@ class _Rays:
         self.buf_f = torch.full((N, K), math.inf, **f32) if K else None
 
     FIELDS = ("o", "d", "t", "t_entry", "t_far", "status", "s0", "first", "clip_start", "has_lo", "t_lo", "f_lo",
-              "bracket", "t_hi", "f_hi", "side", "safe", "pending", "t_min", "abs_min", "buf_t", "buf_f",
+              "bracket", "t_hi", "f_hi", "side", "safe", "gap", "pending", "t_min", "abs_min", "f_min", "own_min", "buf_t", "buf_f",
               "t_cs", "lat")
 
     def take(self, idx):
@@ -156,8 +169,13 @@ class _Rays:
         return new
 
 
-def _step(S: _Rays, idx: torch.Tensor, f: torch.Tensor, cfg: MarchConfig, threshold: float) -> None:
-    """Advance rays ``idx`` of S given f at their current points (in place)."""
+def _step(S: _Rays, idx: torch.Tensor, f: torch.Tensor, cfg: MarchConfig, threshold: float,
+          secant: bool = False) -> None:
+    """Advance rays ``idx`` of S given f at their current points (in place).
+
+    secant: over-relax a step toward the root the last two accepted samples predict (see
+    ``_polish``), still under the rejection rule.
+    """
     t = S.t[idx]
     s0 = S.s0[idx]
     first = S.first[idx]
@@ -175,6 +193,8 @@ def _step(S: _Rays, idx: torch.Tensor, f: torch.Tensor, cfg: MarchConfig, thresh
     better = af < S.abs_min[idx]
     S.abs_min[idx] = torch.where(better, af, S.abs_min[idx])
     S.t_min[idx] = torch.where(better, t, S.t_min[idx])
+    S.f_min[idx] = torch.where(better, f, S.f_min[idx])
+    S.own_min[idx] = S.own_min[idx] | better
     if S.K:
         bt, bf = S.buf_t[idx], S.buf_f[idx]
         worst, wi = bf.max(-1)
@@ -199,15 +219,15 @@ def _step(S: _Rays, idx: torch.Tensor, f: torch.Tensor, cfg: MarchConfig, thresh
 
     has_lo, bracket, pending = S.has_lo[idx], S.bracket[idx], S.pending[idx]
     t_lo, f_lo, t_hi, f_hi = S.t_lo[idx], S.f_lo[idx], S.t_hi[idx], S.f_hi[idx]
-    side, safe = S.side[idx], S.safe[idx]
+    side, safe, gap = S.side[idx], S.safe[idx], S.gap[idx]
 
     alpha = cfg.aggressive
     # Guard of aggressive marching: the new point's ball must cover the unchecked stretch.
     # A point that fails it is not trusted even when |f| is small (it may lie behind a thin
     # part, or inside it near the far face) unless the unchecked gap is thinner than
     # ``min_thickness`` (rejecting every such point cost 4% more queries on a sphere).
-    unsafe = pending & ~bracket & (sf < (alpha - 1) * safe)
-    gap_open = unsafe & ((alpha - 1) * safe - af >= cfg.min_thickness)
+    unsafe = pending & ~bracket & (sf < gap)
+    gap_open = unsafe & (gap - af >= cfg.min_thickness)
     conv = ((af < threshold) & ~gap_open) | clip_hit
     crossed = ~conv & (sf < 0)
     same = ~conv & ~crossed
@@ -239,15 +259,24 @@ def _step(S: _Rays, idx: torch.Tensor, f: torch.Tensor, cfg: MarchConfig, thresh
     # Ordinary (or aggressive) step from an accepted point.
     adv = same & ~reject & ~bracket
     step = sf.clamp(max=cfg.clamp)
+    reach = alpha * step
+    if secant:
+        # Two accepted samples on a falling field predict the root at sf / slope: aim past it
+        # (x1.5), so that the step usually brackets the surface and regula falsi ends it,
+        # instead of being rejected just short of it. Capped like the longest aggressive step.
+        slope = (f_lo - sf) / (t - t_lo).clamp_min(1e-12)
+        aim = torch.where(has_lo & (slope > 0), 1.5 * sf / slope.clamp_min(1e-12), reach)
+        reach = torch.maximum(reach, aim.clamp(max=alpha * cfg.clamp))
     t_lo = torch.where(adv, t, t_lo)
     f_lo = torch.where(adv, sf, f_lo)
     has_lo = has_lo | adv
     t_far = S.t_far[idx]
     escaped = adv & (t + step > t_far)
-    nt = torch.minimum(t + alpha * step, t_far)
+    nt = torch.minimum(t + reach, t_far)
     new_t = torch.where(adv, nt, new_t)
-    new_pending = torch.where(adv, torch.full_like(new_pending, alpha > 1), new_pending)
+    new_pending = torch.where(adv, (reach > step) if secant else torch.full_like(new_pending, alpha > 1), new_pending)
     safe = torch.where(adv, step, safe)
+    gap = torch.where(adv, (alpha - 1) * step if not secant else reach - step, gap)
 
     # A step too small to move t in this precision (far cameras in float32) has converged.
     conv = conv | (adv & (nt == t) & ~escaped)
@@ -261,10 +290,11 @@ def _step(S: _Rays, idx: torch.Tensor, f: torch.Tensor, cfg: MarchConfig, thresh
     S.status[idx] = status
     S.has_lo[idx], S.bracket[idx], S.pending[idx] = has_lo, bracket, new_pending
     S.t_lo[idx], S.f_lo[idx], S.t_hi[idx], S.f_hi[idx] = t_lo, f_lo, t_hi, f_hi
-    S.side[idx], S.safe[idx] = side, safe
+    S.side[idx], S.safe[idx], S.gap[idx] = side, safe, gap
 
 
-def _march(S: _Rays, F: QueryCounter, cfg: MarchConfig, steps: int, threshold: float, dynamic: bool) -> int:
+def _march(S: _Rays, F: QueryCounter, cfg: MarchConfig, steps: int, threshold: float, dynamic: bool,
+           secant: bool = False) -> int:
     """Run ``steps`` evaluations over the rays of S; returns the steps taken."""
     # Rays that never entered the bounding sphere are not marched by any schedule.
     live = (S.status != MISS).nonzero()[:, 0]
@@ -282,7 +312,7 @@ def _march(S: _Rays, F: QueryCounter, cfg: MarchConfig, steps: int, threshold: f
             f = torch.empty_like(S.t)
             f[live] = f_live
             f = f[act]
-        _step(S, act, f, cfg, threshold)
+        _step(S, act, f, cfg, threshold, secant)
         taken += 1
     return taken
 
@@ -335,7 +365,7 @@ def trace(field, cams, cfg: MarchConfig, uv: torch.Tensor | None = None, buffer:
         if mdtype != torch.float32:
             steps += _polish(S, field, F, cfg)
         _finish_state(S)
-        return TraceResult(S.t, S.status == HIT, S.t_min, S.abs_min, S.buf_t, S.buf_f, F.n, steps)
+        return TraceResult(S.t, S.status == HIT, S.t_min, S.abs_min, S.f_min, S.own_min, S.buf_t, S.buf_f, F.n, steps)
 
 
 def _march_threshold(cfg: MarchConfig, mdtype) -> float:
@@ -348,7 +378,12 @@ def _polish(S: _Rays, field, F: QueryCounter, cfg: MarchConfig) -> int:
     """Finish a low-precision march in float32.
 
     The bf16 march only brings rays to within ``coarse_threshold`` of a surface; the float32
-    field then marches those rays on, with the full rules, to ``cfg.threshold``. Rays it
+    field then marches those rays on, with the full rules, to ``cfg.threshold``; with
+    ``finish_secant`` its steps are over-relaxed toward the root its last two samples predict
+    (``_step``'s ``secant``): on the
+    fitted 8x512 decoder at 256 px that cut the float32 queries from 35,080 to 24,273 and the
+    p99 depth error from 1.9e-6 to 8.3e-7 (IoU 0.99951 to 0.99976); plain aggressive steps
+    were rejected every other step at oblique incidence, a linear crawl. Rays it
     cannot converge (bf16 near misses) end as misses. A looser hand-over (2e-2) lost 3% of
     the silhouette on the fitted chair decoder at 128 px: grazing rays then need more float32
     steps than the finish allows.
@@ -361,7 +396,7 @@ def _polish(S: _Rays, field, F: QueryCounter, cfg: MarchConfig) -> int:
     sub.status[:] = ACTIVE
     sub.lat = None
     F32 = QueryCounter(marching(field, torch.float32), cfg.chunk)
-    steps = _march(sub, F32, cfg, cfg.finish_steps, cfg.threshold, True)
+    steps = _march(sub, F32, cfg, cfg.finish_steps, cfg.threshold, True, secant=cfg.finish_secant)
     F.n += F32.n
     for k in _Rays.FIELDS:
         v = getattr(sub, k)
@@ -441,6 +476,7 @@ def _trace_c2f(F: QueryCounter, cams, cfg: MarchConfig, K: int, mdtype):
         # smaller one: the stretch the parent cleared may hold the child's closest approach.
         C.t_min = torch.where(okn & ~root, S.t_min[parent], torch.where(okn, t_start, (-(o * d).sum(-1)).clamp_min(0)))
         C.abs_min = torch.where(okn & ~root, S.abs_min[parent], C.abs_min)
+        C.f_min = torch.where(okn & ~root, S.f_min[parent], C.f_min)
         if level + 2 < len(scales):
             C.lat = lateral(b_idx, nxt, scales[level + 2])
         S = C
@@ -462,6 +498,7 @@ def _trace_naive(F: QueryCounter, o, d, cfg: MarchConfig, K: int) -> TraceResult
     hit = torch.zeros(N, dtype=torch.bool)
     T_min = (-(o * d).sum(-1)).clamp_min(0)
     A_min = torch.full((N,), math.inf, dtype=o.dtype)
+    F_min = torch.zeros(N, dtype=o.dtype)
     buf = torch.zeros(N, K, dtype=o.dtype) if K else None
     buf_f = torch.full((N, K), math.inf, dtype=o.dtype) if K else None
     alpha, thr = cfg.aggressive, cfg.threshold
@@ -478,7 +515,7 @@ def _trace_naive(F: QueryCounter, o, d, cfg: MarchConfig, K: int) -> TraceResult
             f = float(F(o_r + t * d_r)[0])
             samples.append((abs(f), t))
             if abs(f) < A_min[r]:
-                A_min[r], T_min[r] = abs(f), t
+                A_min[r], T_min[r], F_min[r] = abs(f), t, f
             if s0 is None:
                 if clip and f < 0:
                     hit[r], T[r] = True, t
@@ -521,4 +558,4 @@ def _trace_naive(F: QueryCounter, o, d, cfg: MarchConfig, K: int) -> TraceResult
             best = sorted(samples)[:K]
             for k, (fs, ts) in enumerate(best):
                 buf[r, k], buf_f[r, k] = ts, fs
-    return TraceResult(T, hit, T_min, A_min, buf, buf_f, F.n, cfg.max_steps)
+    return TraceResult(T, hit, T_min, A_min, F_min, torch.isfinite(A_min), buf, buf_f, F.n, cfg.max_steps)

@@ -19,7 +19,8 @@ def test_renderer_bench_writes_the_table(tmp_path):
     out = _bench(tmp_path, "renderer")
     rows = list(csv.DictReader(open(out / "renderer.csv")))
     assert list(rows[0].keys()) == bench.COLUMNS
-    assert [r["row"] for r in rows] == ["naive", "parallel", "dynamic", "aggressive", "c2f50", "c2f100", "fast"]
+    assert [r["row"] for r in rows] == ["naive", "parallel", "dynamic", "aggressive", "c2f50", "c2f100", "fast",
+                                      "fast-secant"]
     q = {r["row"]: int(r["queries"]) for r in rows}
     assert q["parallel"] > q["dynamic"] > q["aggressive"] > q["c2f50"]
     for r in rows:
@@ -43,3 +44,32 @@ def test_silhouette_bench_counts_the_deepest_f_samples_exactly(tmp_path):
         k = int(r["interior_samples"])
         assert int(r["queries"]) - q0 == (n_bg * (k + 1) if k else 0)
     assert (out / "silhouette.md").read_text().count("\n|") >= len(rows) + 1
+
+
+def test_renderer_bench_rows_selects_rows_by_name_or_preset(tmp_path):
+    dec, code = _fitted_small_decoder()
+    dec.save(tmp_path / "prior", codes=code[None])
+    out = tmp_path / "out"
+    assert bench.main(["renderer", "--prior", str(tmp_path / "prior"), "--size", "24", "--repeats", "1",
+                       "--out", str(out), "--threads", "1", "--rows", "dist,fast"]) == 0
+    rows = list(csv.DictReader(open(out / "renderer.csv")))
+    assert [r["row"] for r in rows] == ["c2f50", "fast"]
+    assert float(rows[0]["vs_dist"]) == 1.0 and float(rows[1]["vs_dist"]) > 0
+    assert bench.main(["renderer", "--prior", str(tmp_path / "prior"), "--rows", "nope", "--out", str(out)]) == 2
+
+
+def test_backward_bench_times_the_three_passes(tmp_path):
+    out = _bench(tmp_path, "backward")
+    rows = list(csv.DictReader(open(out / "backward.csv")))
+    assert [r["pass"] for r in rows] == ["forward (no graph)", "forward (graph)", "forward + backward"]
+    assert all(int(r["rays"]) == 4 * bench.RAYS_PER_VIEW and float(r["seconds_median"]) > 0 for r in rows)
+    assert float(rows[0]["vs_forward"]) == 1.0
+
+
+def test_meshing_bench_finds_the_sparse_mesh_identical_to_the_dense_one(tmp_path):
+    out = _bench(tmp_path, "meshing")
+    rows = list(csv.DictReader(open(out / "meshing.csv")))
+    assert [r["grid"] for r in rows] == ["dense", "sparse"]
+    assert all(r["identical"] == "True" for r in rows) and int(rows[1]["faces"]) > 0
+    # At 24^3 a voxel (0.087) is too coarse for the 0.1 clamp to prove much: no fewer, no more.
+    assert int(rows[0]["queries"]) == 24**3 >= int(rows[1]["queries"])

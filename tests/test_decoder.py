@@ -356,16 +356,21 @@ def test_for_marching_float32_matches_bind(name):
 BF16_TOL = {"deepsdf": 2e-2, "small": 2e-2, "ln_xyz": 5e-2}
 
 
-@pytest.mark.parametrize("name", sorted(BF16_TOL))
-def test_for_marching_bf16_error_is_bounded(name):
-    torch.manual_seed(12)
+def _bf16_case(name: str, seed: int) -> tuple[Decoder, int]:
+    """A realistic random decoder of architecture ``name`` and its code size."""
+    torch.manual_seed(seed)
     if name in ("deepsdf", "small"):
         spec = DecoderSpec.preset(name)
         dec, L = Decoder(spec), spec.code_size
     else:
         specs, _ = _official(name)
         dec, L = Decoder(DecoderSpec.from_specs(specs)), specs["CodeLength"]
-    _realistic_(dec, 11)
+    return _realistic_(dec, 11), L
+
+
+@pytest.mark.parametrize("name", sorted(BF16_TOL))
+def test_for_marching_bf16_error_is_bounded(name):
+    dec, L = _bf16_case(name, 12)
     code = 0.3 * torch.randn(L)
     field = dec.bind(code)
     march = field.for_marching(torch.bfloat16)
@@ -378,6 +383,22 @@ def test_for_marching_bf16_error_is_bounded(name):
     assert out.dtype == torch.float32 and out.shape == ref.shape
     assert ref.std() > 0.02  # the random net is not trivially flat
     assert (out - ref).abs().max() < BF16_TOL[name]
+
+
+@pytest.mark.parametrize("name", sorted(BF16_TOL))
+def test_for_marching_bf16_fused_layers_give_the_unfused_values(name, monkeypatch):
+    """oneDNN's fused matmul + bias + relu (CPU) is a speed-up only: bit for bit the values of
+    addmm then relu, on every architecture (LayerNorm and xyz_in_all layers take the plain path)."""
+    import dist_core.decoder as D
+
+    if not D._HAS_FUSED_LINEAR:
+        pytest.skip("no oneDNN fused linear in this torch build")
+    dec, L = _bf16_case(name, 13)
+    march = dec.bind(0.3 * torch.randn(L)).for_marching(torch.bfloat16)
+    pts = torch.rand(5000, 3) * 2 - 1  # several chunks and a ragged tail
+    fused = march(pts)
+    monkeypatch.setattr(D, "_HAS_FUSED_LINEAR", False)
+    assert torch.equal(fused, march(pts))
 
 
 def test_bind_rejects_wrong_code_shape():

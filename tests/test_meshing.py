@@ -168,6 +168,23 @@ def test_skip_empty_identical_to_dense_on_a_decoder(dtype):
     assert s["queries"] < 0.2 * 72**3
 
 
+def test_trust_caps_the_proofs_of_a_field_that_is_no_distance_beyond_a_clamp():
+    """Like a DeepSDF decoder past its training clamp: a distance within 0.1 of the surface,
+    steep (x50) beyond. Its large values prove nothing; capped at the clamp they are exact."""
+    base = CASES["union_of_boxes"][0]
+
+    def steep(p):
+        f = base(p)
+        return torch.where(f.abs() < 0.1, f, torch.sign(f) * (0.1 + 50 * (f.abs() - 0.1)))
+
+    v0, f0 = marching_cubes(steep, resolution=57, skip_empty=False)
+    v1, f1 = marching_cubes(steep, resolution=57)
+    assert len(f1) < len(f0)  # without the cap, whole parts are "proven" empty
+    v2, f2, s = marching_cubes(steep, resolution=57, trust=0.1, return_stats=True)
+    assert np.array_equal(v0, v2) and np.array_equal(f0, f2)
+    assert s["queries"] < 0.5 * 57**3
+
+
 def test_skipped_points_have_the_dense_sign():
     """Every grid point the sparse pass did not evaluate has a proven value of the dense sign."""
     from dist_core import meshing
@@ -177,7 +194,7 @@ def test_skipped_points_have_the_dense_sign():
     lo, v = -1.0, voxel(R)
     ev = meshing._Evaluator(fn, R, lo, v, 4096, torch.device("cpu"), torch.float32)
     stats = meshing._new_stats(R)
-    vol = meshing._sparse_volume(ev, 0.0, 1.0, stats)
+    vol = meshing._sparse_volume(ev, 0.0, 1.0, math.inf, stats)
     dense = fn(torch.from_numpy(grid_points(R).reshape(-1, 3)).float()).numpy().reshape(R, R, R)
     assert stats["queries"] < 0.5 * R**3
     assert np.array_equal(np.sign(vol), np.sign(dense))

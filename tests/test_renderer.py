@@ -10,7 +10,7 @@ from dist_core import analytic as A
 from dist_core import losses
 from helpers import Counting, boundary_band, check_finite, front_camera, truth
 
-PRESETS = ["parallel", "dynamic", "aggressive", "dist", "dist100", "fast"]
+PRESETS = ["parallel", "dynamic", "aggressive", "dist", "dist100", "fast", "fast-secant"]
 
 
 # ---- correctness against closed form ---------------------------------------------------------
@@ -87,7 +87,8 @@ def test_unknown_preset_and_gradient_are_errors():
         dc.render(A.Sphere(), front_camera((8, 8)), dc.TracerConfig.preset("dist", gradient="magic"))
 
 
-@pytest.mark.parametrize("preset", ["naive", "parallel", "dynamic", "aggressive", "dist", "dist100", "fast", "reference"])
+@pytest.mark.parametrize("preset", ["naive", "parallel", "dynamic", "aggressive", "dist", "dist100", "fast", "fast-secant",
+                                    "reference"])
 def test_tracer_config_is_the_march_preset_plus_step_defaults(preset):
     cfg = dc.TracerConfig.preset(preset, gradient="implicit", max_steps=77)
     assert isinstance(cfg, dc.MarchConfig) and isinstance(cfg, dc.StepConfig)
@@ -262,6 +263,36 @@ def test_deepest_sdf_sampled_in_bf16_matches_float32_and_keeps_its_gradient():
     assert torch.isfinite(g).all() and g.abs().sum() > 0
 
 
+@pytest.mark.parametrize("preset", ["aggressive", "dist"])
+def test_silhouette_values_without_a_graph_equal_the_differentiable_ones(preset):
+    """Without grad a miss reuses the march's own sample where it has one (no query) and is
+    evaluated on its own ray otherwise: the values are those of the differentiable render."""
+    field = A.chair()
+    cams = _cam_at(2.5, size=(40, 48), f=30.0)  # wide: some rays miss the bounding sphere
+    cfg = dc.TracerConfig.preset(preset, gradient="implicit")
+    diff = dc.render(field, cams, cfg, normals=False)
+    with torch.no_grad():
+        plain = dc.render(field, cams, cfg, normals=False)
+    miss = ~diff.hit
+    assert torch.equal(diff.hit, plain.hit) and miss.sum() > 500
+    torch.testing.assert_close(plain.min_sdf[miss], diff.min_sdf[miss].detach(), atol=1e-6, rtol=0)
+    assert plain.stats.queries < diff.stats.queries
+
+
+@pytest.mark.skipif(not dc.precision.bf16_supported(), reason="no fast bf16 on this CPU")
+def test_silhouette_values_without_a_graph_follow_the_bf16_march():
+    dec, code = _fitted_small_decoder()
+    field = dec.bind(code)
+    cams = _cam_at(2.5, size=(40, 48), f=30.0)
+    cfg = dc.TracerConfig.preset("fast")
+    diff = dc.render(field, cams, cfg, normals=False)
+    with torch.no_grad():
+        plain = dc.render(field, cams, cfg, normals=False)
+    miss = ~diff.hit & ~plain.hit
+    assert miss.sum() > 500
+    assert (plain.min_sdf[miss] - diff.min_sdf[miss].detach()).abs().max() < 5e-3
+
+
 def test_silhouette_gradient_lifts_a_plate_seen_from_above_toward_its_mask():
     """A plate (a wing) seen from 30 degrees above, wider than its mask and 0.08 below it:
     descent must raise it. With f at the surface point the false hits on its top push it
@@ -373,7 +404,7 @@ def test_hard_case_04_camera_very_far_and_very_near():
     assert abs(out.depth[0, 12, 16].item() - 0.01) < 1e-3
 
 
-@pytest.mark.parametrize("preset", ["aggressive", "dist", "fast"])
+@pytest.mark.parametrize("preset", ["aggressive", "dist", "fast", "fast-secant"])
 def test_hard_case_05_thin_plate_is_not_tunnelled(preset):
     plate = A.Plate(thickness=0.004, half_extent=(0.5, 0.5))  # far thinner than a 0.15 step
     cams = _cam_at(2.0, f=40.0)
@@ -491,6 +522,28 @@ def test_hard_case_14_degenerate_intrinsics_raise_a_clear_error():
     cams = dc.Camera.look_at([0.0, 0.0, 2.5], [0, 0, 0], [0, 1, 0], (0.0, 30.0, 16, 12), (24, 32))
     with pytest.raises(ValueError, match="degenerate intrinsics in view 0"):
         dc.render(A.Sphere(0.5), cams)
+
+
+@pytest.mark.parametrize("shape", ["sphere", "box", "chair"])
+def test_low_precision_march_and_its_secant_finish_match_closed_form(shape):
+    """A bf16 march hands its rays to float32 steps over-relaxed toward the root their last two
+    samples predict. Analytic fields march as themselves, so this checks the hand-over and the
+    finish alone: depth on the closed form as closely as the float32 march, same hits."""
+    field = {"sphere": A.Sphere(0.5), "chair": A.chair(),
+             "box": A.Transformed(A.Box((0.4, 0.3, 0.35)), R=dc.so3_exp(torch.tensor([0.3, 0.5, 0.1])))}[shape]
+    cams = front_camera((48, 64), B=2)
+    with torch.no_grad():
+        ref = dc.render(field, cams, dc.TracerConfig.preset("dist"))
+        low = dc.render(field, cams, dc.TracerConfig.preset("dist", march_dtype="bfloat16", finish_secant=True))
+    _, z = truth(field, cams)
+    true_hit = torch.isfinite(z)
+    away = ~boundary_band(true_hit)
+    assert torch.equal(low.hit[away], true_hit[away])
+    both, both_ref = low.hit & true_hit, ref.hit & true_hit
+    err, err_ref = (low.depth[both] - z[both]).abs(), (ref.depth[both_ref] - z[both_ref]).abs()
+    assert both.sum() > 500
+    assert torch.quantile(err.double(), 0.99) <= max(torch.quantile(err_ref.double(), 0.99), 1e-6)
+    assert err.max() <= err_ref.max() + 1e-6
 
 
 def test_hard_case_15_bf16_march_matches_fp32():

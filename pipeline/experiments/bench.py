@@ -1,11 +1,15 @@
 """`dist-bench`: what accuracy costs in time.
 
-    dist-bench renderer [--prior DIR] [--size N] [--out DIR] [--repeats K]
+    dist-bench renderer [--prior DIR] [--size N] [--rows R,...] [--out DIR] [--repeats K] [--threads T]
 
-    dist-bench silhouette [--prior DIR] [--size N] [--out DIR] [--repeats K]
+    dist-bench silhouette [--prior DIR] [--size N] [--out DIR] [--repeats K] [--threads T]
+
+    dist-bench backward [--prior DIR] [--size N] [--out DIR] [--repeats K] [--threads T]
+
+    dist-bench meshing [--prior DIR] [--size N] [--out DIR] [--repeats K] [--threads T]
 
 ``renderer`` reproduces DIST's feedforward table with our tracer: one row per schedule (naive, parallel,
-+dynamic, +aggressive, +coarse-to-fine at 50 and 100 steps, and our ``fast`` preset), with
++dynamic, +aggressive, +coarse-to-fine at 50 and 100 steps, our ``fast`` preset and its ``fast-secant`` trade-off), with
 queries (points the march evaluated: DIST's #query), seconds (median over repeats, one
 process, rows timed side by side), and the depth error and silhouette IoU against a
 converged reference render (1000 plain steps, threshold 1e-6). The scene is a DeepSDF
@@ -17,6 +21,16 @@ first run), or a prior given with --prior.
 fit in progress; per number of interior samples (0: the surface value at background hits),
 the field queries, the seconds of a forward and backward pass (median), and the share of
 pixels that are background hits.
+
+``backward`` prices the gradient of the optimisation's render (``optimize``'s ``Problem.loss``):
+4 views, 2,048 pixels each (half of them in a band around the mask's outline), the ``fast``
+preset with the implicit gradient, silhouette (``background=``) and depth losses, gradients to
+the code and a similarity; the seconds of the forward alone (no graph), of the forward with
+its graph, and of forward plus backward, side by side.
+
+``meshing`` prices marching cubes of the scene's bf16 marching copy (as the export stage
+meshes a prior: ``lipschitz=2, trust=0.1``) at 256^3 and 128^3: the dense grid and the sparse one, their
+queries and seconds, and whether the meshes are identical.
 """
 from __future__ import annotations
 
@@ -28,13 +42,14 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import torch
 
 import dist_core as dc
 
 from ..console import Bars, error, say
 
-ROWS = [  # (row name in the table, tracer preset, overrides)
+ROWS = [  # (row name in the table, tracer preset, overrides); --rows takes names or presets
     ("naive", "naive", {}),
     ("parallel", "parallel", {}),
     ("dynamic", "dynamic", {}),
@@ -42,9 +57,10 @@ ROWS = [  # (row name in the table, tracer preset, overrides)
     ("c2f50", "dist", {}),
     ("c2f100", "dist100", {}),
     ("fast", "fast", {}),
+    ("fast-secant", "fast-secant", {}),  # a trade-off row: see the preset's comment
 ]
 COLUMNS = ["row", "size", "steps", "queries", "queries_per_pixel", "seconds_median",
-           "depth_err_mean", "depth_err_p99", "iou"]
+           "depth_err_mean", "depth_err_p99", "iou", "vs_dist"]
 NAIVE_SIZE = 32  # the per-ray Python loop is for tiny images only
 LONG_RENDER = 30.0  # seconds
 CACHE = Path(os.environ.get("DIST_RECON_CACHE", Path.home() / ".cache" / "dist-recon"))
@@ -73,15 +89,27 @@ def load_scene(prior: str | None, bars: Bars) -> tuple[dc.Field, str]:
 
 
 def _render(field, cams, cfg):
+    """One frame: depth, normals and the silhouette value, without a graph."""
     with torch.no_grad():
-        return dc.render(field, cams, cfg, silhouette=False)
+        return dc.render(field, cams, cfg)
 
 
-def measure(field, size: int, repeats: int) -> list[dict]:
-    """All rows at one image size (naive at NAIVE_SIZE), each against its size's reference."""
+def select_rows(spec: str | None) -> list[tuple[str, str, dict]]:
+    """The ROWS named in ``spec`` ("dist,fast": row names or their presets), in table order."""
+    if not spec:
+        return ROWS
+    want = {w.strip() for w in spec.split(",") if w.strip()}
+    known = {n for n, _, _ in ROWS} | {p for _, p, _ in ROWS}
+    if want - known:
+        raise ValueError(f"unknown rows {sorted(want - known)}; known: {', '.join(sorted(known))}")
+    return [r for r in ROWS if r[0] in want or r[1] in want]
+
+
+def measure(field, size: int, repeats: int, rows_spec: str | None = None) -> list[dict]:
+    """The rows at one image size (naive at NAIVE_SIZE), each against its size's reference."""
     refs = {}
     rows = []
-    for name, preset, over in ROWS:
+    for name, preset, over in select_rows(rows_spec):
         s = min(NAIVE_SIZE, size) if name == "naive" else size
         cams = scene_camera(s)
         if s not in refs:
@@ -112,6 +140,9 @@ def measure(field, size: int, repeats: int) -> list[dict]:
         })
         say(f"  {name:<10} {s:>4}px  {rows[-1]['queries']:>9,} queries  {rows[-1]['seconds_median']:8.3f} s  "
                       f"err mean {rows[-1]['depth_err_mean']:.2e}  p99 {rows[-1]['depth_err_p99']:.2e}  IoU {rows[-1]['iou']:.4f}")
+    base = {r["size"]: r["seconds_median"] for r in rows if r["row"] == "c2f50"}
+    for r in rows:  # seconds against the dist preset's (float32) at the same size, same run
+        r["vs_dist"] = round(r["seconds_median"] / base[r["size"]], 3) if r["size"] in base else float("nan")
     return rows
 
 
@@ -123,14 +154,16 @@ def write_outputs(rows: list[dict], out: Path, scene: str) -> None:
         for r in rows:
             w.writerow({k: (f"{r[k]:.3e}" if k.startswith("depth_err") else r[k]) for k in COLUMNS})
     lines = ["# Renderer: DIST's feedforward table\n", f"Scene: {scene}. CPU threads: {torch.get_num_threads()}; "
-             f"seconds are medians in one process. `queries` counts the march (DIST's #query); "
-             f"`total` adds the differentiable step (normals at hits).\n",
-             "| row | size | steps | queries | q/pixel | total | march dtype | seconds | depth err mean | depth err p99 | IoU |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             f"seconds are medians in one process of one frame (depth, normals, silhouette value); "
+             f"`vs dist`: against the c2f50 row (the `dist` preset, float32) of the same run. `queries` counts "
+             f"the march (DIST's #query); `total` adds the rest of the frame (normals at hits, silhouette "
+             f"values of misses).\n",
+             "| row | size | steps | queries | q/pixel | total | march dtype | seconds | vs dist | depth err mean | depth err p99 | IoU |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append(f"| {r['row']} | {r['size']} | {r['steps']} | {r['queries']:,} | {r['queries_per_pixel']} | "
-                     f"{r['total_queries']:,} | {r['march_dtype']} | {r['seconds_median']} | {r['depth_err_mean']:.2e} | "
-                     f"{r['depth_err_p99']:.2e} | {r['iou']:.4f} |")
+                     f"{r['total_queries']:,} | {r['march_dtype']} | {r['seconds_median']} | {r['vs_dist']} | "
+                     f"{r['depth_err_mean']:.2e} | {r['depth_err_p99']:.2e} | {r['iou']:.4f} |")
     (out / "renderer.md").write_text("\n".join(lines) + "\n")
     _plot(rows, out / "renderer.png")
 
@@ -166,7 +199,7 @@ def renderer_main(args, field, scene: str) -> int:
     rows = []
     for s in sizes:
         say(f"size {s}x{s}")
-        rows += measure(field, s, args.repeats)
+        rows += measure(field, s, args.repeats, args.rows)
     write_outputs(rows, Path(args.out), scene)
     say(f"wrote {Path(args.out) / 'renderer.csv'}, renderer.md, renderer.png")
     return 0
@@ -231,6 +264,128 @@ def silhouette_main(args, field, scene: str) -> int:
     return 0
 
 
+def _write_table(out: Path, name: str, rows: list[dict], title: str, header: list[tuple[str, str]]) -> None:
+    """``name``.csv with every key of ``rows`` and ``name``.md: ``title`` and the columns
+    ``header`` lists as (key, heading)."""
+    out.mkdir(parents=True, exist_ok=True)
+    with open(out / f"{name}.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+    fmt = lambda v: f"{v:,}" if isinstance(v, int) and not isinstance(v, bool) else str(v)  # noqa: E731
+    lines = [title, "| " + " | ".join(h for _, h in header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(fmt(r[k]) for k, _ in header) + " |" for r in rows]
+    (out / f"{name}.md").write_text("\n".join(lines) + "\n")
+    say(f"wrote {out / name}.csv, {name}.md")
+
+
+RAYS_PER_VIEW, BACKWARD_VIEWS = 2048, (0, 1, 2, 3)  # optimize's defaults: 4 views x 2,048 pixels
+
+
+def backward_rows(field, size: int, repeats: int, seed: int = 0) -> list[dict]:
+    """Seconds of the optimisation's render and losses at ``size`` px: forward alone, forward
+    with its graph, and forward plus backward (to the code and a similarity), side by side."""
+    from dist_core import losses
+
+    cams = scene_camera(size, BACKWARD_VIEWS)
+    target = dc.SimilarityField(field, dc.Sim3.from_matrix(0.92, torch.eye(3), torch.tensor([0.04, 0.0, 0.0])))
+    cfg = dc.TracerConfig.preset("fast", gradient="implicit")
+    with torch.no_grad():
+        ref = dc.render(target, cams, cfg, silhouette=False, normals=False)
+    mask, depth = ref.hit, torch.where(ref.hit, ref.depth, torch.zeros_like(ref.depth))
+    # Half the pixels uniform, half from the mask's outline, as optimize samples them.
+    m = mask.float()[:, None]
+    band = (torch.nn.functional.max_pool2d(m, 5, 1, 2) != -torch.nn.functional.max_pool2d(-m, 5, 1, 2))[:, 0]
+    gen = torch.Generator().manual_seed(seed)
+    pix = []
+    for v in range(cams.B):
+        b = band[v].flatten().nonzero()[:, 0]
+        uni = torch.randint(0, size * size, (RAYS_PER_VIEW // 2,), generator=gen)
+        pix.append(torch.cat([uni, b[torch.randint(0, len(b), (RAYS_PER_VIEW - len(uni),), generator=gen)]]))
+    pix = torch.stack(pix)
+    uv = torch.stack([pix % size, pix // size], -1).to(cams.K.dtype) + 0.5
+    take = lambda a: torch.gather(a.flatten(1), 1, pix)  # noqa: E731
+    mask_s, depth_s = take(mask), take(depth)
+    dec = field.decoder
+    code = field.code.detach().clone().requires_grad_(True)
+    params = [code, *(torch.zeros(3, requires_grad=True) for _ in range(2))]
+
+    def step(grad: bool):
+        w, t = params[1], params[2]
+        sim = dc.Sim3(torch.zeros(1), w, t) if grad else dc.Sim3.identity()
+        wf = dc.SimilarityField(dec.bind(code), sim)
+        with torch.set_grad_enabled(grad):
+            out = dc.render(wf, cams, wf.bounded(cfg), uv=uv, normals=False, background=~mask_s)
+            loss = losses.silhouette_loss(out, mask_s) + losses.depth_loss(out, depth_s)
+        return out, loss
+
+    kinds = [("forward (no graph)", lambda: step(False)),
+             ("forward (graph)", lambda: step(True)),
+             ("forward + backward", lambda: torch.autograd.grad(step(True)[1], params, allow_unused=True))]
+    step(True)  # warm-up, untimed
+    times = {k: [] for k, _ in kinds}
+    for _ in range(repeats):  # interleaved: the rows see the same machine load
+        for k, fn in kinds:
+            t0 = time.perf_counter()
+            fn()
+            times[k].append(time.perf_counter() - t0)
+    out, _ = step(False)
+    base = statistics.median(times[kinds[0][0]])
+    rows = []
+    for k, _ in kinds:
+        sec = statistics.median(times[k])
+        rows.append({"pass": k, "size": size, "views": cams.B, "rays": int(pix.numel()), "hits": out.stats.hits,
+                     "queries": out.stats.queries, "seconds_median": round(sec, 4), "vs_forward": round(sec / base, 3)})
+        say(f"  {k:<20} {sec:8.3f} s  {sec / base:.2f}x")
+    return rows
+
+
+def backward_main(args, field, scene: str) -> int:
+    rows = backward_rows(field, args.size or 512, args.repeats)
+    _write_table(Path(args.out), "backward", rows,
+                 f"# Backward: the optimisation's render, forward and backward\n\nScene: {scene}; {rows[0]['views']} "
+                 f"views at {rows[0]['size']} px, {rows[0]['rays']:,} pixels (half near the mask outline), `fast` preset, "
+                 f"implicit gradient, silhouette (`background=`) and depth losses, gradients to the code and a "
+                 f"similarity. CPU threads: {torch.get_num_threads()}; seconds: medians, the passes interleaved. "
+                 f"`queries`: the forward's.\n",
+                 [("pass", "pass"), ("queries", "queries"), ("seconds_median", "seconds"), ("vs_forward", "vs forward")])
+    return 0
+
+
+def meshing_rows(field, resolutions: list[int], repeats: int) -> list[dict]:
+    """Dense and sparse marching cubes of ``field``'s bf16 marching copy (the export stage's)."""
+    dtype = torch.bfloat16 if dc.bf16_supported("cpu") else torch.float32
+    mf = dc.field.marching(field, dtype)
+    rows = []
+    for res in resolutions:
+        meshes = {}
+        for kind, skip in (("dense", False), ("sparse", True)):
+            times = []
+            for _ in range(1 if kind == "dense" else repeats):
+                t0 = time.perf_counter()
+                v, f, st = dc.marching_cubes(mf, resolution=res, lipschitz=2.0, trust=0.1, skip_empty=skip, return_stats=True)
+                times.append(time.perf_counter() - t0)
+            meshes[kind] = (v, f)
+            rows.append({"grid": kind, "resolution": res, "queries": st["queries"],
+                         "share": round(st["queries"] / st["dense_queries"], 4), "seconds_median": round(statistics.median(times), 3),
+                         "vertices": len(v), "faces": len(f), "identical": None})
+            say(f"  {kind:<6} {res:>4}^3  {st['queries']:>11,} queries ({rows[-1]['share']:.2%})  {rows[-1]['seconds_median']:8.2f} s")
+        same = all(np.array_equal(a, b) for a, b in zip(meshes["dense"], meshes["sparse"]))
+        rows[-1]["identical"] = rows[-2]["identical"] = same
+    return rows
+
+
+def meshing_main(args, field, scene: str) -> int:
+    rows = meshing_rows(field, [args.size] if args.size else [256, 128], args.repeats)
+    _write_table(Path(args.out), "meshing", rows,
+                 f"# Marching cubes: dense against sparse\n\nScene: {scene}, its bf16 marching copy (float32 where bf16 "
+                 f"is not fast), `lipschitz=2, trust=0.1` (the export stage's: DeepSDF's clamp). CPU threads: {torch.get_num_threads()}; seconds: "
+                 f"median (the dense grid once). `identical`: the same vertices and faces, array for array.\n",
+                 [("grid", "grid"), ("resolution", "resolution"), ("queries", "queries"), ("share", "of dense"),
+                  ("seconds_median", "seconds"), ("faces", "faces"), ("identical", "identical")])
+    return 0
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="dist-bench", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     common = argparse.ArgumentParser(add_help=False)
@@ -242,16 +397,28 @@ def main(argv=None) -> int:
     sub = p.add_subparsers(dest="cmd", required=True)
     r = sub.add_parser("renderer", parents=[common], help="DIST's feedforward table: queries, seconds and accuracy per schedule")
     r.add_argument("--size", type=int, help="one image size (default: 512 and 128)")
+    r.add_argument("--rows", help="comma-separated rows or presets (e.g. dist,fast; default: all)")
     sl = sub.add_parser("silhouette", parents=[common], help="the silhouette loss's deepest-f samples: queries and seconds")
     sl.add_argument("--size", type=int, help="image size (default: 128)")
+    bw = sub.add_parser("backward", parents=[common], help="the optimisation's render: forward against forward + backward")
+    bw.add_argument("--size", type=int, help="image size (default: 512)")
+    me = sub.add_parser("meshing", parents=[common], help="marching cubes: dense against sparse, queries and seconds")
+    me.add_argument("--size", type=int, help="one grid resolution (default: 256 and 128)")
     args = p.parse_args(argv)
+    if getattr(args, "rows", None):
+        try:
+            select_rows(args.rows)
+        except ValueError as e:
+            error("dist-bench", str(e))
+            return 2
     torch.set_num_threads(args.threads or os.cpu_count() or 1)
     if args.prior and not (Path(args.prior) / "specs.json").exists():
         error("dist-bench", f"{args.prior}: not a prior folder (no specs.json)")
         return 2
     with Bars() as bars:
         field, scene = load_scene(args.prior, bars)
-    return (renderer_main if args.cmd == "renderer" else silhouette_main)(args, field, scene)
+    mains = {"renderer": renderer_main, "silhouette": silhouette_main, "backward": backward_main, "meshing": meshing_main}
+    return mains[args.cmd](args, field, scene)
 
 
 if __name__ == "__main__":

@@ -46,5 +46,8 @@ def decoder_mesh(dec: dc.Decoder, code: torch.Tensor, resolution: int) -> tuple[
     """Marching cubes of the decoder at ``code`` [L] over [-1, 1]^3 (bf16 where fast)."""
     dtype = torch.bfloat16 if dc.bf16_supported("cpu") else torch.float32
     field = dec.bind(code.detach()).for_marching(dtype)
-    # A trained decoder is only roughly 1-Lipschitz: a looser bound keeps thin parts.
-    return dc.marching_cubes(field, resolution=resolution, lipschitz=2.0)
+    # A trained decoder is only roughly 1-Lipschitz near its surface (a looser bound keeps thin
+    # parts) and no distance at all beyond its training clamp (every shipped prior's
+    # ClampingDistance is DeepSDF's 0.1): without the cap the chair prior's sparse mesh lost
+    # faces against the dense one (docs/performance.md).
+    return dc.marching_cubes(field, resolution=resolution, lipschitz=2.0, trust=0.1)
