@@ -122,11 +122,11 @@ class ReconConfig:
     workdir: str = MISSING  # configs/recon.yaml: outputs/<input folder name>
     prior_dir: Optional[str] = None  # a prior folder in DeepSDF's layout; overrides prior=<name>
     seed: int = 0
-    # torch threads. 1 by default: on this busy 2-core machine a demo run at 2 threads beside
-    # other jobs had not finished optimize after 35 min (1 thread: 192 s), spinning intra-op
-    # threads lose the cores they wait for; and the thread count changes the sums, so a run
-    # resumed with another count would not end where it would have. null: what a launcher
-    # leaves the job (OMP_NUM_THREADS), else every core the process may use.
+    # torch threads. 1 by default: 2 made the demo's optimize 1.41x faster on an idle 2-core
+    # machine, but beside other jobs a run at 2 had not finished it after 35 min (1 thread:
+    # 192 s): spinning intra-op threads lose the cores they wait for. And the thread count
+    # changes the sums, so a run resumed with another count would not end where it would
+    # have. null: what a launcher leaves the job (OMP_NUM_THREADS), else every core.
     threads: Optional[int] = 1
     force: list[str] = field(default_factory=list)  # stages to rerun even when done, e.g. [optimize,export]
     only: Optional[str] = None  # run this one stage (its inputs must exist), e.g. export
