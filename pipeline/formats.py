@@ -99,6 +99,11 @@ def image_files(folder: Path) -> list[Path]:
     return sorted(p for p in Path(folder).iterdir() if p.suffix.lower() in IMAGE_EXT)
 
 
+def scaled(size, scale: float) -> tuple[int, int]:
+    """An image size (W, H) times ``scale``, rounded: how ingest resizes frames."""
+    return round(size[0] * scale), round(size[1] * scale)
+
+
 @dataclass
 class FrameIndex:
     """``frames.json``: the frames ingest kept, at ``width`` x ``height`` (the input's
@@ -122,6 +127,15 @@ class FrameIndex:
     @property
     def size(self) -> tuple[int, int]:  # (W, H), OpenCV's order
         return self.width, self.height
+
+    @property
+    def sfm_dir(self) -> str:
+        """The folder of the frames COLMAP sees: their own larger copy, or the fit's."""
+        return "frames_sfm" if self.sfm_scale else "frames"
+
+    @property
+    def sfm_size(self) -> tuple[int, int]:  # (W, H) of the frames in sfm_dir
+        return scaled(self.source_size, self.sfm_scale) if self.sfm_scale else self.size
 
     @property
     def colour(self) -> bool:
@@ -472,6 +486,30 @@ def read_mesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
     except (OSError, ValueError) as e:
         raise InputError(path, f"unreadable mesh ({e})") from None
     return np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int64).reshape(-1, 3)
+
+
+# -- the fit's log ----------------------------------------------------------------------------
+
+def write_fit_log(workdir: Path, rows: list[dict]) -> None:
+    """``optim/log.csv``: one row a step (columns: every key any row has; ``val_iou`` only on
+    validated steps)."""
+    import csv
+
+    with open(Path(workdir) / "optim" / "log.csv", "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(dict.fromkeys(k for r in rows for k in r)))
+        w.writeheader()
+        w.writerows(rows)
+
+
+def read_fit_log(workdir: Path) -> list[dict]:
+    """The rows of ``optim/log.csv`` as strings ([] without one)."""
+    import csv
+
+    path = Path(workdir) / "optim" / "log.csv"
+    if not path.exists():
+        return []
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
 
 
 # -- reports ----------------------------------------------------------------------------------

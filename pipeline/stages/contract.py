@@ -99,8 +99,6 @@ def cached(workdir: Path, name: str, key: str, outputs: list[str], compute: Call
     ``compute()`` (which writes the outputs and returns the summary; an entry ``warnings``,
     a list of lines, is shown to the user) and record it with ``key``."""
     workdir = Path(workdir)
-    if workdir.exists() and not workdir.is_dir():
-        raise InputError(workdir, "is a file, not a folder (give another workdir=)")
     doc = _marker_doc(workdir, name)
     if doc is not None and doc.get("key") == key and all((workdir / o).exists() for o in outputs) \
             and (intact is None or intact()):

@@ -20,7 +20,7 @@ import torch
 import dist_core as dc
 
 from ..errors import InputError
-from ..formats import CAMERAS, read_cameras, read_mesh, read_run_log, read_similarity, stage_cameras, write_report
+from ..formats import CAMERAS, read_cameras, read_fit_log, read_mesh, read_run_log, read_similarity, stage_cameras, write_report
 from .contract import StageResult, done_summary
 
 NAME = "evaluate"
@@ -59,17 +59,16 @@ def chamfer_vs_gt(workdir: Path, gt: Path, n_points: int, seed: int) -> dict:
     else:  # a similarity needs three camera centres
         raise InputError(gt / CAMERAS, f"names {len(common)} of the {len(est)} reconstructed frames; "
                                        f"at least 3 are needed to compare with the truth")
-    resid = np.linalg.norm((s * A @ R.T + t) - B, axis=1)
+    rmse = float(np.sqrt((np.linalg.norm((s * A @ R.T + t) - B, axis=1) ** 2).mean()))
     g = read_similarity(gt / "sim3.json")
     v = (s * est_verts @ R.T + t - g.t) @ g.R / g.scale  # est world -> true world -> canonical
     gt_verts, gt_faces = read_mesh(gt / "mesh_canonical.ply")
     if len(est_faces) == 0:
-        return {"chamfer_x1000": None, "camera_centre_rmse": float(np.sqrt((resid ** 2).mean())), "note": "empty mesh"}
+        return {"chamfer_x1000": None, "camera_centre_rmse": rmse, "note": "empty mesh"}
     cd = dc.chamfer_meshes(v, est_faces, gt_verts, gt_faces,
                            n_points=n_points, seed=seed)
     scene_scale = float(np.linalg.norm(B - B.mean(0), axis=1).mean()) or float(np.linalg.norm(B, axis=1).mean())
-    return {"chamfer_x1000": 1000 * cd, "camera_centre_rmse": float(np.sqrt((resid ** 2).mean())),
-            "camera_centre_rmse_relative": float(np.sqrt((resid ** 2).mean()) / scene_scale),
+    return {"chamfer_x1000": 1000 * cd, "camera_centre_rmse": rmse, "camera_centre_rmse_relative": rmse / scene_scale,
             "cameras_compared": len(common), "umeyama_scale": s}
 
 
@@ -78,12 +77,12 @@ def _markdown(cfg, report: dict, metrics: dict, workdir: Path, pictures: list[Pa
              f"- Chamfer x1000 (canonical, vs gt): {_fmt(report['chamfer_x1000'])}",
              f"- camera-centre RMSE after similarity fit: {_fmt(metrics.get('camera_centre_rmse'))}",
              f"- frames used: {report['frames_used']} (poses: {report['poses_source']})",
-             f"- mesh: `{report['mesh']}`", "", "| stage | seconds | summary |", "|---|---|---|"]
+             f"- mesh: `{report['mesh']}`"]
+    lines += [f"- warning: {w}" for v in report["stages"].values() for w in v.get("warnings", [])]
+    lines += ["", "| stage | seconds | summary |", "|---|---|---|"]
     for s, v in report["stages"].items():
         extra = ", ".join(f"{k}={json.dumps(x)}" for k, x in v.items() if k not in ("seconds", "skipped"))
         lines.append(f"| {s} | {v['seconds']}{' (done before)' if v['skipped'] else ''} | {extra} |")
-    for w in (w for v in report["stages"].values() for w in v.get("warnings", [])):
-        lines.insert(lines.index("| stage | seconds | summary |") - 1, f"- warning: {w}")
     lines += ["", "## Pictures", ""]
     lines += [f"![{p.stem}]({p.relative_to(workdir)})" for p in pictures]
     lines += ["", "Overlays (green: the fit's silhouette, red: the mask's outline), the loss and silhouette IoU "
@@ -94,8 +93,6 @@ def _markdown(cfg, report: dict, metrics: dict, workdir: Path, pictures: list[Pa
 
 def _pictures(workdir: Path) -> list[Path]:
     """report/: the fit's curves and three views of the mesh, plus the export's overlays."""
-    import csv
-
     import cv2
 
     from ..pictures import BACK_LEFT, FRONT_RIGHT, SIDE, fit_curves, shade
@@ -103,13 +100,10 @@ def _pictures(workdir: Path) -> list[Path]:
     out = workdir / "report"
     out.mkdir(exist_ok=True)
     made = sorted((workdir / "overlays").glob("*.png"))[:3]
-    log = workdir / "optim" / "log.csv"
-    if log.exists():
-        with open(log, newline="") as f:
-            rows = list(csv.DictReader(f))
-        if rows:
-            fit_curves(rows, out / "curves.png")
-            made.append(out / "curves.png")
+    rows = read_fit_log(workdir)
+    if rows:
+        fit_curves(rows, out / "curves.png")
+        made.append(out / "curves.png")
     mesh = workdir / "mesh_canonical.ply"
     if mesh.exists():
         v, f = read_mesh(mesh)

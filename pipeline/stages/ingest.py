@@ -16,7 +16,8 @@ import numpy as np
 
 from ..console import native_output_to
 from ..errors import InputError
-from ..formats import FrameIndex, image_files, read_depth, read_frame_index, read_image, read_mask, write_frames
+from ..formats import (FrameIndex, image_files, read_depth, read_frame_index, read_image, read_mask, scaled,
+                       write_frames)
 from .contract import StageResult, cached, settings_hash
 
 NAME = "ingest"
@@ -73,6 +74,13 @@ def sharpness(img: np.ndarray) -> float:
     return float(cv2.Laplacian(cv2.cvtColor(img, cv2.COLOR_BGR2GRAY), cv2.CV_64F).var())
 
 
+def _resize(W: int, H: int, max_side: int) -> tuple[float, tuple[int, int]]:
+    """The scale that brings the longer side to at most ``max_side`` (0: none; never up) and
+    the size (W, H) it gives."""
+    scale = min(1.0, max_side / max(H, W)) if max_side else 1.0
+    return scale, scaled((W, H), scale)
+
+
 def _views_without_colour(cfg, workdir: Path, files: list[Path]) -> dict:
     """Frames named after the depth (or mask) files, at their size; no images are written."""
     shapes = {p: (read_depth(p) if p.parent.name == "depth" else read_mask(p)).shape for p in files}
@@ -80,9 +88,7 @@ def _views_without_colour(cfg, workdir: Path, files: list[Path]) -> dict:
     odd = next((p for p in files if shapes[p] != (H, W)), None)
     if odd is not None:
         raise InputError(odd, f"is {shapes[odd][1]}x{shapes[odd][0]}, {files[0].name} is {W}x{H}")
-    c = cfg.ingest
-    scale = min(1.0, c.max_side / max(H, W)) if c.max_side else 1.0
-    size = (round(W * scale), round(H * scale))
+    scale, size = _resize(W, H, cfg.ingest.max_side)
     records = [{"name": p.stem, "source": f"{p.parent.name}/{p.name}", "index": i, "sharpness": None}
                for i, p in enumerate(files)]
     write_frames(workdir, FrameIndex(size[0], size[1], [W, H], scale, "none", records, [], [p.stem for p in files]), ())
@@ -135,16 +141,14 @@ def _ingest(cfg, workdir: Path, kind: str, files: list[Path]) -> dict:
     if not keep:
         raise InputError(cfg.input, "no frames left after stride and blur rejection")
     H, W = first
-    scale = min(1.0, c.max_side / max(H, W)) if c.max_side else 1.0
-    size = (round(W * scale), round(H * scale))
+    scale, size = _resize(W, H, c.max_side)
     if min(size) < MIN_SIDE:
         raise InputError(where(sources[0]), f"frames of {W}x{H} are {size[0]}x{size[1]} after resizing "
                                             f"(ingest.max_side={c.max_side}); both sides must be at least "
                                             f"{MIN_SIDE} pixels")
     records = [{"name": names[i], "source": sources[i], "index": i, "sharpness": round(sharp[i], 2)} for i in keep]
     # COLMAP's features want more pixels than the fit: its own copy where that is larger.
-    sfm_scale = min(1.0, c.sfm_max_side / max(H, W)) if c.sfm_max_side else 1.0
-    sfm_size = (round(W * sfm_scale), round(H * sfm_scale))
+    sfm_scale, sfm_size = _resize(W, H, c.sfm_max_side)
     if sfm_size[0] <= size[0]:
         sfm_scale = None
 
@@ -165,7 +169,7 @@ def frames_intact(workdir: Path) -> bool:
         index = read_frame_index(workdir)
     except InputError:
         return False
-    dirs = ["frames"] + (["frames_sfm"] if index.sfm_scale else [])
+    dirs = {"frames", index.sfm_dir}
     return not index.colour or all((workdir / d / f"{n}.png").exists() for d in dirs for n in index.names)
 
 

@@ -6,7 +6,7 @@ scale), DIST's photometric warp to each view's nearest neighbour with ``w_photo`
 at the rendered points against the neighbour's frame where the neighbour's render agrees on
 the depth), and the code regulariser.
 
-Each step renders ``views_per_step`` random views with the ``renderer`` preset:
+Each step renders ``views_per_step`` random views with the ``optim.tracer`` settings:
 ``rays_per_view`` pixels of the full frames, ``boundary_frac`` of them drawn from a band
 around the mask's outline (where the silhouette loss lives; thin parts such as chair legs
 vanish in a downsampled image), or, with ``rays_per_view: 0``, whole images resized to
@@ -29,7 +29,6 @@ by ~0.01 between equally good states (chair 10000: kept step 50 at 0.803 over th
 """
 from __future__ import annotations
 
-import csv
 import time
 from pathlib import Path
 
@@ -42,7 +41,7 @@ from dist_core import losses
 
 from ..errors import InputError
 from ..formats import (CAMERAS, REFINED_CAMERAS, Fit, Similarity, read_cameras, read_frame, read_frame_index, read_init,
-                       write_cameras, write_result)
+                       write_cameras, write_fit_log, write_result)
 from ..priors.load import load_prior
 from .contract import StageResult, cached, input_text, settings_hash
 from .observe import observations
@@ -92,10 +91,10 @@ class Problem:
             self.depth = torch.nn.functional.interpolate(self.full_depth[:, None], size=size, mode="nearest")[:, 0]
         self.band = outline_band(masks) if masks is not None else None
         self.use_photo = cfg.optim.w_photo > 0
-        if self.use_photo and not read_frame_index(workdir).colour:
-            raise InputError("optim.w_photo", "the photometric term needs colour frames; this input has depth or "
-                                              "masks alone")
         if self.use_photo:
+            if not read_frame_index(workdir).colour:
+                raise InputError("optim.w_photo", "the photometric term needs colour frames; this input has depth "
+                                                  "or masks alone")
             self._photometric(workdir)
         self.prior = load_prior(cfg.prior_ref)
         self.rcfg = cfg.optim.tracer.build()
@@ -417,10 +416,7 @@ def _optimize(cfg, workdir: Path, key: str, progress) -> dict:
                               "best": best, "opt": opt.state_dict(), "rng": rng.bit_generator.state, "rows": rows,
                               "restart_scores": restart_scores, "start": start,
                               "elapsed": elapsed + time.perf_counter() - t0})
-    with open(out / "log.csv", "w", newline="") as f:
-        w = csv.DictWriter(f, fieldnames=list(dict.fromkeys(k for r in rows for k in r)))  # val_iou: checkpoint rows only
-        w.writeheader()
-        w.writerows(rows)
+    write_fit_log(workdir, rows)
     last_iou = rows[-1].get("val_iou") if rows else None
     kept = cfg.optim.iters
     if (cfg.optim.keep_best and best is not None and last_iou is not None

@@ -138,9 +138,8 @@ def _poses(cfg, workdir: Path, index, known: set[str]) -> dict:
             raise InputError(src, "no colour frames for COLMAP (depth or masks alone): give the poses in cameras.json")
         else:  # on the larger frames ingest kept for features, if any; K scaled to and fro
             f = index.sfm_scale / scale if index.sfm_scale else 1.0
-            size = tuple(round(v * index.sfm_scale) for v in index.source_size) if index.sfm_scale else index.size
-            poses, pts = run_colmap(cfg, workdir, names, size, None if K_known is None else K_known * f,
-                                    "frames_sfm" if index.sfm_scale else "frames")
+            poses, pts = run_colmap(cfg, workdir, names, index.sfm_size, None if K_known is None else K_known * f,
+                                    index.sfm_dir)
             poses = {n: (K / f, R, t) for n, (K, R, t) in poses.items()}
             source = "colmap"
     used = [n for n in names if n in poses]
