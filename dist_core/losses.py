@@ -74,22 +74,26 @@ def sample_image(img: torch.Tensor, uv: torch.Tensor, mode: str = "bilinear") ->
 
 
 def warp_loss(out1: RenderOutput, cam2: Camera, img1: torch.Tensor, img2: torch.Tensor,
-              depth2: torch.Tensor, agree: float = 1e-3) -> torch.Tensor:
+              depth2: torch.Tensor, agree: float = 0.015) -> torch.Tensor:
     """Two-view photometric consistency (DIST's multi-view loss).
 
     out1: render of view 1 (with grad), whole image or ``uv`` pixels; cam2: view 2 (B views
     paired with out1's); img1: view 1's colours at out1's pixels, [B, H1, W1, C] or [B, N, C];
-    img2: [B, H, W, C] colours of view 2 and depth2: [B, H, W] its depth rendered without
-    grad, both at cam2's image size. View-1 hits are projected into view 2; a point counts only where its depth agrees
-    with view 2's render (squared difference < ``agree``: the occlusion test) and it lands
-    inside the image. L1 between view 1's colour and view 2's bilinear sample.
+    img2: [B, H, W, C] colours of view 2 at cam2's image size; depth2: [B, Hd, Wd] view 2's
+    depth rendered without grad (0 = no surface), at cam2's size or a coarser one (sampled at
+    the same place in the image). View-1 hits are projected into view 2; a point counts only
+    where its depth agrees with view 2's render to ``agree`` of that depth (the occlusion
+    test; relative, so it holds in a world of any scale, COLMAP's arbitrary one included) and
+    it lands inside the image. L1 between view 1's colour and view 2's bilinear sample.
     """
     B, H, W, C = img2.shape  # the image the points land in
     pts = out1.points.reshape(B, -1, 3)
     uv2, z2 = cam2.project(pts)
-    d2 = sample_image(depth2[..., None], uv2.detach(), mode="nearest")[..., 0]
+    Hd, Wd = depth2.shape[-2:]
+    scale = torch.tensor([Wd / W, Hd / H], dtype=uv2.dtype, device=uv2.device)
+    d2 = sample_image(depth2[..., None], uv2.detach() * scale, mode="nearest")[..., 0]
     inside = (uv2[..., 0] >= 0) & (uv2[..., 0] <= W) & (uv2[..., 1] >= 0) & (uv2[..., 1] <= H) & (z2 > 0)
-    vis = out1.hit.reshape(B, -1) & inside & (d2 > 0) & ((z2.detach() - d2) ** 2 < agree)
+    vis = out1.hit.reshape(B, -1) & inside & (d2 > 0) & ((z2.detach() - d2).abs() < agree * d2)
     c2 = sample_image(img2, uv2)
     c1 = img1.reshape(B, -1, C)
     return _mean((c1 - c2).abs().mean(-1), vis, pts)

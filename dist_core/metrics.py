@@ -4,7 +4,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-__all__ = ["chamfer", "chamfer_meshes", "iou"]
+__all__ = ["chamfer", "chamfer_meshes", "chamfer_parts", "iou"]
 
 
 def _points(x, name: str) -> np.ndarray:
@@ -41,15 +41,24 @@ def chamfer(points_a, points_b) -> float:
     return _mean_sq_nn(a, b) + _mean_sq_nn(b, a)
 
 
-def chamfer_meshes(verts_a, faces_a, verts_b, faces_b, n_points: int = 30000, seed: int = 0) -> float:
+def chamfer_parts(points_a, points_b) -> tuple[float, float]:
+    """The two directions of ``chamfer``: (mean_a min_b |a - b|^2, mean_b min_a |a - b|^2).
+    With a = a reconstruction and b = the truth: (accuracy, completeness)."""
+    a = _points(points_a, "points_a")
+    b = _points(points_b, "points_b")
+    return _mean_sq_nn(a, b), _mean_sq_nn(b, a)
+
+
+def chamfer_meshes(verts_a, faces_a, verts_b, faces_b, n_points: int = 30000, seed: int = 0, parts: bool = False):
     """Chamfer distance between two triangle meshes from ``n_points`` area-uniform surface
-    samples on each (seeds ``seed`` and ``seed + 1``, so the two sample sets are independent).
+    samples on each (seeds ``seed`` and ``seed + 1``, so the two sample sets are independent);
+    with ``parts``, its two directions (``chamfer_parts``) instead of their sum.
     """
     from .meshing import sample_surface
 
     pa = sample_surface(verts_a, faces_a, n_points, seed=seed)
     pb = sample_surface(verts_b, faces_b, n_points, seed=seed + 1)
-    return chamfer(pa, pb)
+    return chamfer_parts(pa, pb) if parts else chamfer(pa, pb)
 
 
 def iou(mask_a, mask_b) -> float:

@@ -122,6 +122,23 @@ class DeepSDFConfig:
 
 
 @dataclass
+class LinConfig:
+    """``method=lin``: the Lin et al.-style photometric mesh optimisation
+    (pipeline/stages/lin.py); iterations, views a step, rays a view, rates and seed are
+    ``optim``'s, so both methods run on one budget."""
+
+    variant: str = "code"  # code: the prior's mesh moved by its code (MeshSDF); vertices: free vertices
+    resolution: int = 48  # marching cubes grid of the prior's mesh (a few thousand vertices)
+    w_photo: float = 1.0  # colour L1 between a frame and its partner through the halfway view
+    w_mask: float = 0.0  # silhouette term (lin_mask); Lin use no masks
+    w_scale: float = 1.0  # (log scale - its start)^2
+    w_lap: float = 1.0  # vertices: uniform Laplacian^2 / mean edge^2
+    w_edge: float = 1.0  # vertices: relative change of the edge lengths^2
+    lr_vert: float = 1.0e-3  # vertices: Adam's rate for the offsets (canonical units)
+    occlusion_tol: float = 1.0e-3  # relative: a ray meeting a surface this close past the point still sees it
+
+
+@dataclass
 class ExportConfig:
     resolution: int = 128  # marching cubes grid over the canonical cube
     overlays: int = 6  # frames with the fit's silhouette drawn on them
@@ -143,7 +160,8 @@ class ReconConfig:
     prior_dir: Optional[str] = None  # a prior folder in DeepSDF's layout; overrides prior=<name>
     seed: int = 0
     # dist: DIST's differentiable sphere tracing (optim); deepsdf: DeepSDF's code fit to the
-    # back-projected depth points (the sparse-depth baseline; needs depth and given cameras).
+    # back-projected depth points (the sparse-depth baseline; needs depth and given cameras);
+    # lin: a Lin et al.-style photometric mesh optimisation (the video baseline; ``lin``).
     method: str = "dist"
     # torch threads. 1 by default: 2 made the demo's optimize 1.41x faster on an idle 2-core
     # machine, but beside other jobs a run at 2 had not finished it after 35 min (1 thread:
@@ -159,6 +177,7 @@ class ReconConfig:
     align: AlignConfig = field(default_factory=AlignConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
     deepsdf: DeepSDFConfig = field(default_factory=DeepSDFConfig)
+    lin: LinConfig = field(default_factory=LinConfig)
     export: ExportConfig = field(default_factory=ExportConfig)
     evaluate: EvaluateConfig = field(default_factory=EvaluateConfig)
 
@@ -179,7 +198,8 @@ class ReconConfig:
                         ("optim.iters", 0), ("optim.views_per_step", 1), ("optim.rays_per_view", 0),
                         ("optim.image_side", 8), ("optim.ckpt_every", 1), ("optim.val_views", 1), ("optim.val_every", 1),
                         ("optim.preview_every", 1),
-                        ("deepsdf.iters", 1), ("deepsdf.samples_per_iter", 2), ("export.resolution", 8),
+                        ("deepsdf.iters", 1), ("deepsdf.samples_per_iter", 2), ("lin.resolution", 8),
+                        ("export.resolution", 8),
                         ("export.overlays", 0), ("export.colour_views", 0),
                         ("evaluate.n_points", 1)):
             section, name = key.split(".")
@@ -197,7 +217,8 @@ class ReconConfig:
                 and self.optim.boundary_frac + self.optim.depth_frac <= 1):
             raise InputError("optim.depth_frac", "optim.boundary_frac and optim.depth_frac are shares of the rays: "
                                                  "each at least 0, together at most 1")
-        for key, value, allowed in (("method", self.method, ("dist", "deepsdf")),
+        for key, value, allowed in (("method", self.method, ("dist", "deepsdf", "lin")),
+                                    ("lin.variant", self.lin.variant, ("code", "vertices")),
                                     ("observe.masks", self.observe.masks, ("given", "none")),
                                     ("deepsdf.bf16", str(self.deepsdf.bf16).lower(), ("auto", "on", "off"))):
             if value not in allowed:

@@ -72,7 +72,7 @@ def test_deepsdf_method_and_depth_only_on_one_view(single, tmp_path):  # noqa: F
     rep = json.loads((tmp_path / "m" / "report.json").read_text())
     assert rep["stages"]["observe"]["masks"] is False and rep["stages"]["optimize"]["used_depth"]
     _expect_error([src, f"prior_dir={prior}", f"workdir={tmp_path / 'e'}", *FAST, *GIVEN, "method=deep"],
-                  "method: must be dist or deepsdf")
+                  "method: must be dist or deepsdf or lin")
 
 
 def _rot_z(deg: float) -> np.ndarray:

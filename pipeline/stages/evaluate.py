@@ -67,10 +67,11 @@ def chamfer_vs_gt(workdir: Path, gt: Path, n_points: int, seed: int) -> dict:
     gt_verts, gt_faces = read_mesh(gt / "mesh_canonical.ply")
     if len(est_faces) == 0:
         return {"chamfer_x1000": None, "camera_centre_rmse": rmse, "note": "empty mesh"}
-    cd = dc.chamfer_meshes(v, est_faces, gt_verts, gt_faces,
-                           n_points=n_points, seed=seed)
+    acc, comp = dc.chamfer_meshes(v, est_faces, gt_verts, gt_faces, n_points=n_points, seed=seed, parts=True)
+    cd = acc + comp
     scene_scale = float(np.linalg.norm(B - B.mean(0), axis=1).mean()) or float(np.linalg.norm(B, axis=1).mean())
-    return {"chamfer_x1000": 1000 * cd, "camera_centre_rmse": rmse, "camera_centre_rmse_relative": rmse / scene_scale,
+    return {"chamfer_x1000": 1000 * cd, "chamfer_acc_x1000": 1000 * acc, "chamfer_comp_x1000": 1000 * comp,
+            "camera_centre_rmse": rmse, "camera_centre_rmse_relative": rmse / scene_scale,
             "cameras_compared": len(common), "umeyama_scale": s}
 
 
@@ -102,7 +103,9 @@ def camera_errors(workdir: Path, gt: Path) -> dict | None:
 
 def _markdown(cfg, report: dict, metrics: dict, workdir: Path, pictures: list[Path]) -> str:
     lines = ["# dist-recon report", "", f"input: `{cfg.input}`  prior: `{cfg.prior_ref}`", "",
-             f"- Chamfer x1000 (canonical, vs gt): {_fmt(report['chamfer_x1000'])}",
+             f"- Chamfer x1000 (canonical, vs gt): {_fmt(report['chamfer_x1000'])}"
+             + (f" (accuracy {_fmt(metrics['chamfer_acc_x1000'])} + completeness {_fmt(metrics['chamfer_comp_x1000'])})"
+                if metrics.get("chamfer_acc_x1000") is not None else ""),
              f"- camera-centre RMSE after similarity fit: {_fmt(metrics.get('camera_centre_rmse'))}",
              *([f"- given cameras against gt/ (median): rotation {_fmt(metrics['median_rot_err_before'])} -> "
                 f"{_fmt(metrics['median_rot_err_after'])} degrees, centre {_fmt(metrics['median_trans_err_before'])} -> "

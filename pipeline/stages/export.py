@@ -1,7 +1,7 @@
 """Stage ``export``: the fitted shape as coloured meshes, and overlays of its silhouette on the frames.
 
-Marching cubes of the prior at the fitted code over the canonical cube [-1, 1]^3 ->
-``mesh_canonical.ply``; the same mesh through the fitted similarity -> ``mesh.ply`` (world
+Marching cubes of the prior at the fitted code over the canonical cube [-1, 1]^3 (or the
+fitted mesh itself, ``method=lin lin.variant=vertices``) -> ``mesh_canonical.ply``; the same mesh through the fitted similarity -> ``mesh.ply`` (world
 frame of ``cameras.json``), both with vertex colours from the frames that see each vertex
 (``export.colour_views`` of them); ``overlays/<frame>.png``: each frame with the rendered silhouette
 (green) and the observed mask's outline (red), seen by the refined cameras where optimize
@@ -17,9 +17,10 @@ import torch
 
 import dist_core as dc
 
-from ..formats import read_frame, read_frame_index, read_result, stage_cameras, write_mesh
+from ..formats import read_frame, read_frame_index, read_mesh, read_result, stage_cameras, write_mesh
 from ..priors.load import decoder_mesh, load_prior
 from .contract import StageResult, cached, done_key, settings_hash
+from .lin import Raycaster
 from .observe import observations
 from .views import backdrop, overlay, silhouettes, spread
 
@@ -66,7 +67,10 @@ def vertex_colours(world: np.ndarray, faces: np.ndarray, cams: dc.Camera, names:
 def _export(cfg, workdir: Path) -> dict:
     fit = read_result(workdir)
     dec, sim = load_prior(cfg.prior_ref), fit.sim.sim3()
-    verts, faces = decoder_mesh(dec, fit.code, cfg.export.resolution)  # as the prior's own report meshes
+    if fit.doc.get("mesh"):  # method=lin's free vertices: the fitted mesh itself
+        verts, faces = read_mesh(workdir / fit.doc["mesh"])
+    else:
+        verts, faces = decoder_mesh(dec, fit.code, cfg.export.resolution)  # as the prior's own report meshes
     with torch.no_grad():
         world = sim.apply(torch.tensor(verts, dtype=torch.float32)).numpy()
     cams, names = stage_cameras(workdir, refined=True, dtype=torch.float32)
@@ -80,8 +84,12 @@ def _export(cfg, workdir: Path) -> dict:
     wf = dc.SimilarityField(dec.bind(fit.code), sim)
     rcfg = wf.bounded(cfg.export.tracer.build())
     (workdir / "overlays").mkdir(exist_ok=True)
+    caster = Raycaster(world, faces) if fit.doc.get("mesh") and len(faces) else None
     for i in sel:
-        hit = silhouettes(wf, cams[[int(i)]], rcfg)[0].numpy()
+        if fit.doc.get("mesh"):
+            hit = (caster.pixels(cams[[int(i)]])[0] >= 0 if caster else np.zeros(cams.size, bool)).reshape(cams.size)
+        else:
+            hit = silhouettes(wf, cams[[int(i)]], rcfg)[0].numpy()
         cv2.imwrite(str(workdir / "overlays" / f"{names[i]}.png"),
                     overlay(backdrop(workdir, names[i]), hit, None if masks is None else masks[i]))
     return {"vertices": int(len(verts)), "faces": int(len(faces)), "overlays": int(len(sel)),

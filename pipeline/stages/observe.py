@@ -69,9 +69,10 @@ def sparsify(depth: np.ndarray, keep, seed: int) -> np.ndarray:
 
 def _observe(cfg, frames: list[dict], mfiles, dfiles, size_src, size, workdir: Path) -> dict:
     src = Path(cfg.input)
-    if not (mfiles or dfiles):
-        raise InputError(src, "no masks/ and no depth/: nothing to fit the shape to (the photometric "
-                              "warp alone is not implemented yet)")
+    colour_only = cfg.method == "lin" or cfg.optim.w_photo > 0  # frames compared with each other
+    if not (mfiles or dfiles or colour_only):
+        raise InputError(src, "no masks/ and no depth/: nothing to fit the shape to (observation=photometric "
+                              "fits the colours alone)")
     summary = {"masks": bool(mfiles), "depth": bool(dfiles)}
     masks = depth = None
     if mfiles:

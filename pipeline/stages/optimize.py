@@ -45,7 +45,7 @@ from ..errors import InputError
 from ..formats import (CAMERAS, REFINED_CAMERAS, Fit, Similarity, read_cameras, read_frame, read_frame_index, read_init,
                        write_cameras, write_fit_log, write_result)
 from ..priors.load import load_prior
-from . import deepsdf
+from . import deepsdf, lin
 from .contract import StageResult, cached, input_text, settings_hash
 from .observe import observations
 from .views import backdrop, masks_at, overlay, spread
@@ -181,7 +181,12 @@ class Problem:
             with torch.no_grad():  # the partner's depth only decides visibility (DIST's warp)
                 o2 = self.render(wf, cam2, silhouette=False, normals=False)
             depth2 = torch.where(o2.hit, o2.depth, torch.zeros_like(o2.depth))
-            terms["photo"] = self.cfg.optim.w_photo * losses.warp_loss(out, cam2, rgb, self.small_rgb[v2], depth2)
+            # Colours at one resolution: full-frame pixels against the partner's full frame,
+            # whole small images against its small one (the depth stays at image_side).
+            full = pix is not None
+            img2 = self.full_rgb[v2] if full else self.small_rgb[v2]
+            cam2c = self.views(self.full_cams, v2, delta) if full else cam2
+            terms["photo"] = self.cfg.optim.w_photo * losses.warp_loss(out, cam2c, rgb, img2, depth2)
         if delta is not None:  # pose updates stay small: SfM is right up to noise
             terms["cameras"] = self.cfg.optim.w_cam * delta.pow(2).sum(1).mean()
         iou = dc.iou(out.hit, mask) if mask is not None else float("nan")
@@ -469,7 +474,8 @@ def _optimize(cfg, workdir: Path, key: str, progress) -> dict:
 
 
 def run(cfg, workdir: Path, progress=None) -> StageResult:
-    """``method=deepsdf``: the point fit of ``deepsdf.py`` instead. Reads ``cameras.json``,
+    """``method=deepsdf``: the point fit of ``deepsdf.py`` instead; ``method=lin``: the
+    photometric mesh fit of ``lin.py``. Reads ``cameras.json``,
     ``observe/``, ``init.json`` and (photometric term, previews) ``frames/``; writes ``optim/ckpt.pt`` (resumable), ``optim/log.csv`` (one row a step),
     ``optim/previews/``, ``optim/result.json`` (the code, ``sim3`` and the fit's figures) and,
     with ``refine_cameras``, ``optim/cameras.json``."""
@@ -477,5 +483,8 @@ def run(cfg, workdir: Path, progress=None) -> StageResult:
     if cfg.method == "deepsdf":  # the sparse-depth baseline (pipeline/stages/deepsdf.py)
         key = settings_hash("deepsdf", cfg.deepsdf, cfg.prior_ref, cfg.seed, input_text(workdir, "init.json", "align"))
         return cached(workdir, NAME, key, ["optim/result.json"], lambda: deepsdf.fit(cfg, workdir, progress))
+    if cfg.method == "lin":  # the video baseline (pipeline/stages/lin.py)
+        key = settings_hash("lin", cfg.lin, cfg.optim, cfg.prior_ref, cfg.seed, input_text(workdir, "init.json", "align"))
+        return cached(workdir, NAME, key, ["optim/result.json"], lambda: lin.fit(cfg, workdir, key, progress))
     key = settings_hash(cfg.optim, cfg.prior_ref, cfg.seed, input_text(workdir, "init.json", "align"))
     return cached(workdir, NAME, key, ["optim/result.json"], lambda: _optimize(cfg, workdir, key, progress))
