@@ -49,6 +49,7 @@ tables: setup
 tables-quick: setup
 	$(VENV)/bin/dist-tables sparse_depth --quick
 	$(VENV)/bin/dist-tables camera --quick
+	$(VENV)/bin/dist-tables video --quick
 
 # What accuracy costs in time (README): four decoder sizes trained alike on 40 procedural chairs
 # (150 epochs), each evaluated on 10 held-out chairs (400 steps of 2000 samples, meshes at 128^3).

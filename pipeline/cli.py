@@ -23,6 +23,8 @@ Common overrides: prior=chair (or prior_dir=<folder>)  optim.iters=200  optim.tr
   threads=2 (torch threads; default 1; null: what a launcher leaves the job, else every core)
   observation=silhouette|depth|silhouette_depth|photometric (what the fit compares with;
     default: the masks and depth the input has)   method=deepsdf (DeepSDF's fit to the depth points)
+  method=lin (a Lin et al.-style photometric mesh fit; lin.w_mask=1 adds the silhouette;
+    lin.variant=vertices frees the vertices)
   align.source=given align.init_file=gt/sim3.json (the placement known: one view is enough)
   optim.freeze_code=true optim.freeze_sim=true optim.refine_cameras=true (cameras from a fixed shape)
 Sweeps (Hydra multirun; a job's folder is named by the overrides that vary, and a rerun of a

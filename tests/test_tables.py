@@ -18,7 +18,7 @@ from pipeline.stages.deepsdf import depth_samples
 from pipeline.stages.evaluate import camera_errors
 
 from test_known_pose import GIVEN, single  # noqa: F401  (the one-view fixture)
-from test_recon import BIN, FAST, _cli, _expect_error
+from test_recon import BIN, FAST, _cli, _expect_error, scene  # noqa: F401  (the handheld fixture)
 
 
 def _sphere_depth(cams: dc.Camera, centre: np.ndarray, r: float) -> np.ndarray:
@@ -132,9 +132,32 @@ def test_tables_markdown_medians_and_ratios():
     assert "| sofa | 0.25 | 1.25 |" in md  # 2.0 / 8.0 and 2.0 / 1.6
 
 
-def test_dist_tables_video_is_not_there_yet():
-    r = subprocess.run([str(BIN / "dist-tables"), "video"], capture_output=True, text=True, timeout=60)
-    assert r.returncode == 2 and "Lin" in r.stderr and "Traceback" not in r.stderr
+def test_dist_tables_video_runs_two_methods_from_one_start(scene, tmp_path):  # noqa: F811
+    # One chair as a small pmo scene, the Lin-style baseline and DIST with masks, true cameras:
+    # the table's columns, the same alignment start in both runs, the figure, and a rerun that
+    # runs nothing.
+    _, prior = scene
+    cmd = [str(BIN / "dist-tables"), "video", "--categories", "chair", "--n", "1", "--methods", "lin", "dist_mask",
+           "--colmap-methods", "--jobs", "1", "--work", str(tmp_path / "work"), "--out", str(tmp_path / "out"),
+           "--sim", "scene.intrinsics.width=64", "scene.intrinsics.height=64", "scene.intrinsics.fx=70.0",
+           "scene.trajectory.azimuth_step_deg=60", "--", f"prior_dir={prior}", *FAST, "lin.resolution=24"]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stdout[-1500:] + r.stderr[-1500:]
+    with open(tmp_path / "out" / "video.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert list(rows[0]) == tables.VIDEO_COLUMNS
+    assert {(r["method"], r["cameras"]) for r in rows} == {("lin", "true"), ("dist_mask", "true"), ("ceiling", "true")}
+    for r in rows:
+        if r["method"] != "ceiling":
+            assert float(r["chamfer_x1000"]) == pytest.approx(float(r["chamfer_acc"]) + float(r["chamfer_comp"]))
+    runs = tmp_path / "work" / "video" / "runs" / "chair" / "chair-10000"
+    starts = [json.loads((runs / f"{m}-true" / "init.json").read_text())["sim3"] for m in ("lin", "dist_mask")]
+    assert starts[0] == starts[1]  # the same alignment start
+    assert (tmp_path / "out" / "video.png").exists() and "dist_mask / lin" in (tmp_path / "out" / "video.md").read_text()
+    logs = sorted((tmp_path / "work" / "video" / "logs").glob("*.log"))
+    before = [p.read_text() for p in logs]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0 and [p.read_text() for p in logs] == before  # nothing ran again
 
 
 def test_dist_tables_sparse_depth_runs_and_resumes(single, tmp_path):  # noqa: F811

@@ -21,15 +21,27 @@ silhouette, the depth, both, or the photometric warp (``observation=...``,
 ``optim.refine_cameras``, ``freeze_code``, ``freeze_sim``): rotation and translation errors
 before and after, per camera.
 
-``renderer``: ``dist-bench renderer`` (DIST's feedforward table). ``video`` arrives with the
-Lin et al.-style baseline.
+``video``: DIST against the Lin et al.-style baseline on Lin's protocol. Held-out shapes of the
+chair, plane and car priors (their test seeds), each as a 72-view ``pmo`` scene (textured
+object over rotating photo panoramas) with its true cameras, and as the ``pmo_ground`` scene
+(the same orbit over a textured ground, which COLMAP can register) with COLMAP's. Methods,
+every one a plain ``dist-recon`` run with the same alignment start (align.source=search on
+the masks: deterministic, so every method starts from the same similarity): ``lin``
+(``method=lin``, colour only), ``lin_mask`` (and a silhouette term), ``dist_photo`` (DIST's
+warp alone, ``observation=photometric``), ``dist_mask`` (the default silhouette fit),
+``dist_mask_photo`` (silhouette and warp), and the prior's ``ceiling``. Chamfer x1000 as the
+sum and each direction (accuracy: reconstruction to truth; completeness: truth to
+reconstruction), seconds per video.
+
+``renderer``: ``dist-bench renderer`` (DIST's feedforward table).
 
 Every cell runs through the ordinary CLIs: ``dist-sim`` makes each scene (deterministic),
 ``dist-recon SCENE -m ...`` runs the scene's cells as one Hydra multirun (``-- hydra/launcher=
 joblib`` or ``submitit_slurm`` scale a run out). A killed run, rerun, finishes only what is
 missing (finished stages are skipped). Writes ``<out>/<name>.csv``, ``.md``, ``.json`` (every
 run's figures and the command that made it) and ``.png``. ``--quick``: 3 shapes a category,
-levels dense, 100 and 20, noise 10 degrees.
+levels dense, 100 and 20, noise 10 degrees; for ``video`` one shape a category, COLMAP's
+cameras for ``dist_mask`` alone.
 """
 from __future__ import annotations
 
@@ -67,6 +79,13 @@ CAMERA_FIT = ["align.source=given", "align.init_file=fixed_shape.json", "optim.f
               "optim.freeze_sim=true", "optim.refine_cameras=true", "optim.w_cam=0",
               "optim.views_per_step=8", "optim.iters=60", "optim.rays_per_view=256", "optim.lr_cam=0.02", "optim.keep_best=false",
               "export.resolution=64", *LEAN]
+# Lin's protocol (pmo scenes) with the pipeline's own defaults; no overlays, colours or pictures.
+VIDEO_CATEGORIES = ["chair", "plane", "car"]
+VIDEO_METHODS = {"lin": ["method=lin"], "lin_mask": ["method=lin", "lin.w_mask=1"],
+                 "dist_photo": ["observation=photometric", "observe.masks=given"],  # masks place it, the fit ignores them
+                 "dist_mask": [], "dist_mask_photo": ["optim.w_photo=1"]}
+VIDEO_BASE = [*LEAN]
+VIDEO_COLUMNS = ["category", "shape", "method", "cameras", "chamfer_x1000", "chamfer_acc", "chamfer_comp", "seconds"]
 SPARSE_COLUMNS = ["category", "shape", "method", "level", "chamfer_x1000", "seconds"]
 CAMERA_COLUMNS = ["category", "shape", "observation", "noise_deg", "rot_err_before", "rot_err_after",
                   "trans_err_before", "trans_err_after", "seconds"]
@@ -399,6 +418,132 @@ def camera_plot(rows: list[dict], path: Path) -> None:
     plt.close(fig)
 
 
+# -- video --------------------------------------------------------------------------------
+
+def single_run(scene: Path, workdir: Path, overrides: list[str], log: Path) -> Path:
+    """One ``dist-recon`` run into ``workdir`` unless it holds a report (a rerun resumes)."""
+    if not (workdir / "report.json").exists():
+        rc = _run([_bin("dist-recon"), str(scene), f"workdir={workdir}", *overrides], log)
+        if rc:
+            raise RuntimeError(f"dist-recon exited {rc} (see {log})")
+    return workdir
+
+
+def video_scene(shape: Shape, work: Path, methods: dict[str, list[str]], colmap: list[str], overrides: list[str],
+                sim: list[str], known: dict | None = None) -> list[dict]:
+    want = {(m, "true") for m in methods} | {(m, "colmap") for m in colmap}
+    have = (known or {}).get((shape.category, shape.name), [])
+    if {(r["method"], r["cameras"]) for r in have} >= want:
+        return [r for r in have if (r["method"], r["cameras"]) in want or r["method"] == "ceiling"]
+    log = work / "logs" / f"{shape.category}-{shape.tag}.log"
+    scenes = {"true": work / "scenes" / shape.category / shape.tag,
+              "colmap": work / "scenes" / shape.category / f"{shape.tag}-ground"}
+    simulate(shape, scenes["true"], "pmo", sim, log)
+    if colmap:
+        simulate(shape, scenes["colmap"], "pmo_ground", ["scene.cameras=intrinsics", *sim], log)
+    rows = []
+    for cams, names in (("true", list(methods)), ("colmap", colmap)):
+        for m in names:
+            job = single_run(scenes[cams], work / "runs" / shape.category / shape.tag / f"{m}-{cams}",
+                             [f"prior={shape.category}", "threads=1", *VIDEO_BASE, *VIDEO_METHODS[m], *overrides], log)
+            rep = json.loads((job / "report.json").read_text())
+            rows.append({"category": shape.category, "shape": shape.name, "method": m, "cameras": cams,
+                         "chamfer_x1000": rep["chamfer_x1000"], "chamfer_acc": rep.get("chamfer_acc_x1000"),
+                         "chamfer_comp": rep.get("chamfer_comp_x1000"), "seconds": job_seconds(job), "run": str(job)})
+    prior = prior_figures(shape.category)
+    rows.append({"category": shape.category, "shape": shape.name, "method": "ceiling", "cameras": "true",
+                 "chamfer_x1000": prior["ceiling"].get(shape.name), "chamfer_acc": None, "chamfer_comp": None,
+                 "seconds": prior["seconds"], "run": f"models/{shape.category}/report.json"})
+    return rows
+
+
+def video_markdown(rows: list[dict], cmd: str) -> str:
+    methods = [*VIDEO_METHODS, "ceiling"]
+    lines = [f"<!-- made by: {cmd} -->", "# Video: DIST against a Lin et al.-style baseline (Chamfer x1000, median)", "",
+             "pmo scenes (Lin's protocol, 72 views over photo panoramas) with the true cameras; the ground-plane "
+             "variant with COLMAP's. Each cell: the median Chamfer x1000 = accuracy (reconstruction to truth) + "
+             "completeness (truth to reconstruction), and the median seconds of one video (one thread); the "
+             "ceiling's seconds are the prior's fit.", "",
+             "| category | cameras | method | shapes | Chamfer x1000 | accuracy | completeness | seconds |",
+             "|---|---|---|---|---|---|---|---|"]
+    keys = dict.fromkeys((r["category"], r["cameras"], r["method"]) for r in rows)
+    for cat, cams, m in sorted(keys, key=lambda k: (VIDEO_CATEGORIES.index(k[0]) if k[0] in VIDEO_CATEGORIES else 9,
+                                                    k[1] != "true", methods.index(k[2]))):
+        sel = [r for r in rows if (r["category"], r["cameras"], r["method"]) == (cat, cams, m)]
+        lines.append(f"| {cat} | {cams} | {m} | {len(sel)} | {_f(_median([r['chamfer_x1000'] for r in sel]))} | "
+                     f"{_f(_median([r['chamfer_acc'] for r in sel]))} | {_f(_median([r['chamfer_comp'] for r in sel]))} | "
+                     f"{_f(_median([r['seconds'] for r in sel]), 0)} |")
+    lines += ["", "## Targets (true cameras)", "",
+              "| category | dist_mask / lin (<= 0.6) | dist_mask / lin_mask (<= 0.8) | dist_photo / lin (< 1) | "
+              "dist_mask colmap / true (<= 1.1) |", "|---|---|---|---|---|"]
+    for cat in dict.fromkeys(r["category"] for r in rows):
+        med = lambda m, c="true": _median([r["chamfer_x1000"] for r in rows  # noqa: E731
+                                           if (r["category"], r["method"], r["cameras"]) == (cat, m, c)])
+        ratio = lambda a, b: _f(a / b if a and b else None, 2)  # noqa: E731
+        lines.append(f"| {cat} | {ratio(med('dist_mask'), med('lin'))} | {ratio(med('dist_mask'), med('lin_mask'))} | "
+                     f"{ratio(med('dist_photo'), med('lin'))} | {ratio(med('dist_mask', 'colmap'), med('dist_mask'))} |")
+    return "\n".join(lines) + "\n"
+
+
+def video_figure(rows: list[dict], path: Path, per_category: int = 1) -> None:
+    """Shaded canonical meshes side by side: the truth, Lin-style, DIST (true cameras), for the
+    first ``per_category`` shapes of each category."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ..formats import read_mesh
+    from ..pictures import shade
+
+    cols = [("truth", None), ("lin", "lin"), ("lin_mask", "lin_mask"), ("dist_photo", "dist_photo"),
+            ("dist_mask", "dist_mask")]
+    picks = []
+    for cat in dict.fromkeys(r["category"] for r in rows):
+        for shape in list(dict.fromkeys(r["shape"] for r in rows if r["category"] == cat))[:per_category]:
+            runs = {r["method"]: r for r in rows if r["shape"] == shape and r["category"] == cat and r["cameras"] == "true"}
+            if any(m in runs for _, m in cols[1:]):
+                picks.append((cat, shape, runs))
+    if not picks:
+        return
+    fig, axes = plt.subplots(len(picks), len(cols), figsize=(1.9 * len(cols), 1.9 * len(picks)), squeeze=False)
+    for row, (cat, shape, runs) in zip(axes, picks):
+        run = Path(next(r["run"] for m, r in runs.items() if m != "ceiling"))  # <work>/runs/<cat>/<tag>/<cell>
+        truth = run.parents[3] / "scenes" / cat / run.parent.name / "gt" / "mesh_canonical.ply"
+        for ax, (title, m) in zip(row, cols):
+            ax.axis("off")
+            mesh = truth if m is None else Path(runs[m]["run"]) / "mesh_canonical.ply" if m in runs else None
+            if mesh is None or not mesh.exists():
+                continue
+            ax.imshow(shade(*read_mesh(mesh), size=140), cmap="gray", vmin=0, vmax=1)
+            chamfer = "" if m is None else f"\n{runs[m]['chamfer_x1000']:.2f}" if runs[m]["chamfer_x1000"] else ""
+            ax.set_title(f"{title}{chamfer}" if title != "truth" else f"{shape}\ntruth", fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def run_video(a, overrides: list[str], cmd: str) -> list[str]:
+    work = Path(a.work) / "video"
+    methods = {m: VIDEO_METHODS[m] for m in (a.methods or VIDEO_METHODS)}
+    colmap = a.colmap_methods if a.colmap_methods is not None else ["dist_mask"] if a.quick else list(methods)
+    key = settings_key(VIDEO_BASE, methods, overrides, a.sim)
+    known = recorded(Path(a.out), "video", key)
+    cats = [c for c in (a.categories or VIDEO_CATEGORIES) if c in VIDEO_CATEGORIES]
+    per = [held_out(cat, 1 if a.quick else a.n, work, real=False) for cat in cats]
+    jobs = [(s, work, methods, colmap, overrides, a.sim, known) for s in _interleaved(per)]
+    ours = {(j[0].category, j[0].name) for j in jobs}
+    others = [r for k, rs in known.items() if k not in ours for r in rs]
+
+    def write(rows, errors):
+        rows = rows + others
+        _write(Path(a.out), "video", rows, VIDEO_COLUMNS, video_markdown(rows, cmd), cmd,
+               {"errors": errors, "methods": methods, "colmap_methods": colmap, "base": VIDEO_BASE, "settings_key": key})
+        video_figure(rows, Path(a.out) / "video.png")
+
+    return _cells(jobs, video_scene, a.jobs, "video", write)[1]
+
+
 # -- the command ----------------------------------------------------------------------------
 
 def _write(out: Path, name: str, rows: list[dict], columns: list[str], md: str, cmd: str, extra: dict) -> None:
@@ -442,7 +587,7 @@ def run_sparse(a, overrides: list[str], cmd: str) -> list[str]:
     work, levels = Path(a.work) / "sparse_depth", a.levels or (QUICK_LEVELS if a.quick else LEVELS)
     key = settings_key(SPARSE_DIST, SPARSE_DEEPSDF, overrides, a.sim)
     known = recorded(Path(a.out), "sparse_depth", key)
-    per = [held_out(cat, 3 if a.quick else a.n, work, real=not a.quick) for cat in a.categories or CATEGORIES]
+    per = [held_out(cat, 3 if a.quick else a.n, work, real=not a.quick) for cat in a.categories or CATEGORIES if cat in CATEGORIES]
     jobs = [(s, work, levels, overrides, a.sim, known) for s in _interleaved(per)]
     ours = {(j[0].category, j[0].name) for j in jobs}
     others = [r for k, rs in known.items() if k not in ours for r in rs]  # kept: shapes this run does not touch
@@ -461,7 +606,7 @@ def run_camera(a, overrides: list[str], cmd: str) -> list[str]:
     work, noises = Path(a.work) / "camera", a.noises or (QUICK_NOISES if a.quick else NOISES)
     key = settings_key(CAMERA_FIT, overrides, a.sim)
     known = recorded(Path(a.out), "camera", key)
-    per = [held_out(cat, 3 if a.quick else a.n_camera, work, real=False) for cat in a.categories or CATEGORIES]
+    per = [held_out(cat, 3 if a.quick else a.n_camera, work, real=False) for cat in a.categories or CATEGORIES if cat in CATEGORIES]
     jobs = [(s, n, work, overrides, a.sim, known) for s in _interleaved(per) for n in noises]
     ours = {(j[0].category, j[0].name) for j in jobs}
     others = [r for k, rs in known.items() if k not in ours for r in rs]  # kept: shapes this run does not touch
@@ -534,20 +679,21 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--jobs", type=int, default=2, help="scenes reconstructed side by side (one thread each)")
     ap.add_argument("--out", help="where the tables go (default: docs/tables; --quick: docs/tables/quick)")
     ap.add_argument("--work", default="outputs/tables", help="scenes and runs (resumable; default: outputs/tables)")
-    ap.add_argument("--categories", nargs="+", choices=CATEGORIES, help="a subset of sofa, plane, table")
+    ap.add_argument("--categories", nargs="+", choices=CATEGORIES + VIDEO_CATEGORIES,
+                    help="a subset of sofa, plane, table (video: chair, plane, car)")
     ap.add_argument("--n", type=int, default=10, help="sparse depth: held-out procedural shapes a category (default 10)")
     ap.add_argument("--n-camera", type=int, default=5, help="camera: held-out shapes a category (default 5)")
     ap.add_argument("--levels", nargs="+", help="sparse depth: these levels only (e.g. dense 20)")
     ap.add_argument("--noises", nargs="+", type=float, help="camera: these pose noises only (degrees)")
+    ap.add_argument("--methods", nargs="+", choices=list(VIDEO_METHODS), help="video: these methods only")
+    ap.add_argument("--colmap-methods", nargs="*", choices=list(VIDEO_METHODS),
+                    help="video: the methods also run on COLMAP's cameras (default: all; --quick: dist_mask; none: true only)")
     ap.add_argument("--sim", nargs="+", default=[], metavar="KEY=VALUE", help="dist-sim overrides for every scene")
     a = ap.parse_args(argv[: argv.index("--")] if "--" in argv else argv)
     a.out = a.out or ("docs/tables/quick" if a.quick else "docs/tables")
     cmd = "dist-tables " + " ".join(argv)
-    names = ["renderer", "sparse_depth", "camera"] if a.name == "all" else [a.name]
-    if "video" in names:
-        error("dist-tables", "video: the video table arrives with the Lin et al.-style baseline (not built yet)")
-        return 2
-    runners = {"sparse_depth": run_sparse, "camera": run_camera, "renderer": run_renderer}
+    names = ["renderer", "sparse_depth", "camera", "video"] if a.name == "all" else [a.name]
+    runners = {"sparse_depth": run_sparse, "camera": run_camera, "renderer": run_renderer, "video": run_video}
     errors = []
     t0 = time.perf_counter()
     for name in names:

@@ -81,6 +81,8 @@ class Problem:
         cams, self.names, self.poses_source = posed.camera(torch.float32), posed.names, posed.source
         self.posed_K = torch.tensor(posed.Ks, dtype=torch.float64)  # exact, for the refined cameras' file
         masks, depth = observations(workdir)
+        if cfg.optim.w_sil <= 0:  # the masks placed the object (align) but the fit does not see them
+            masks = None
         factor = cfg.optim.image_side / max(cams.size)
         self.full_cams, self.cams = cams, cams.scaled(factor)
         size = self.cams.size
