@@ -124,14 +124,18 @@ class DeepSDFConfig:
 @dataclass
 class LinConfig:
     """``method=lin``: the Lin et al.-style photometric mesh optimisation
-    (pipeline/stages/lin.py); iterations, views a step, rays a view, rates and seed are
-    ``optim``'s, so both methods run on one budget."""
+    (pipeline/stages/lin.py); iterations, views a step, rays a view, the similarity's rate,
+    the schedule and the seed are ``optim``'s, so both methods run on one budget."""
 
     variant: str = "code"  # code: the prior's mesh moved by its code (MeshSDF); vertices: free vertices
     resolution: int = 48  # marching cubes grid of the prior's mesh (a few thousand vertices)
+    # Adam's rate for the code (optim.lr_code is DIST's). Chair 10000 (pmo, true cameras, 150
+    # steps, Chamfer x1000 from 5.37 at the start): 0.01 -> 15.7, 0.003 -> 7.0, 0.001 -> 0.90;
+    # each step's photometric gradient is noisy and Adam takes a full step along it.
+    lr_code: float = 1.0e-3
     w_photo: float = 1.0  # colour L1 between a frame and its partner through the halfway view
     w_mask: float = 0.0  # silhouette term (lin_mask); Lin use no masks
-    w_scale: float = 1.0  # (log scale - its start)^2
+    w_scale: float = 0.01  # Lin's -log(scale / its start): keeps the mesh from shrinking
     w_lap: float = 1.0  # vertices: uniform Laplacian^2 / mean edge^2
     w_edge: float = 1.0  # vertices: relative change of the edge lengths^2
     lr_vert: float = 1.0e-3  # vertices: Adam's rate for the offsets (canonical units)

@@ -21,11 +21,12 @@ evaluation), so that the renderer and the loss are the only differences:
   where both frames see the same face (a ray from each camera centre to the point meets that
   face first: the occlusion test by face id). ``lin.w_mask`` > 0 (``lin_mask``) adds a
   silhouette term (Lin use no masks): the 2D Chamfer between the projected visible rim edges
-  and the mask's outline. Regularisers: the code's (``optim.w_code``), the scale's log
-  change (``lin.w_scale``), and the free vertices'.
+  and the mask's outline. Regularisers as Lin's: ``optim.w_code`` * mean((z - z0)^2) from the
+  aligned start z0, ``lin.w_scale`` * -log(s / s0) against shrinking, and the free vertices'.
 
-Adam with optimize's rates (``optim.lr_code``, ``lr_sim``, cosine decay to ``lr_final``);
-``lin.lr_vert`` for the free vertices.
+Adam with optimize's schedule (``optim.lr_sim``, cosine decay to ``lr_final``), the code's
+own rate ``lin.lr_code`` (a tenth of DIST's: see pipeline/config.py) and ``lin.lr_vert`` for
+the free vertices.
 """
 from __future__ import annotations
 
@@ -206,13 +207,15 @@ class LinProblem:
         terms["photo"] = lc.w_photo * (torch.stack(photo).mean() if photo else zero)
         if self.masks is not None:
             terms["silhouette"] = lc.w_mask * torch.stack(sil).mean()
-        if base is None:
-            terms["code"] = o.w_code * losses.code_regularizer(code)
+        if base is None:  # Lin's ||z - z0||^2, as DIST's mean form (z0: the aligned start)
+            terms["code"] = o.w_code * losses.code_regularizer(code - self.code0)
         else:
             edges, len0 = edges0
             terms["laplacian"] = lc.w_lap * meshops.uniform_laplacian(verts, edges).pow(2).sum(-1).mean() / len0 ** 2
             terms["edges"] = lc.w_edge * ((meshops.edge_lengths(verts, edges) - len0) / len0).pow(2).mean()
-        terms["scale"] = lc.w_scale * (sim.log_scale - self.log_scale0).pow(2).sum()
+        # Lin's scale prior, -log(s / s0): the photometric loss alone lets a mesh shrink onto
+        # the pixels its frames agree on.
+        terms["scale"] = -lc.w_scale * (sim.log_scale - self.log_scale0).sum()
         return sum(terms.values()), {k: float(v) for k, v in terms.items()}, used / max(covered, 1)
 
     def _silhouette(self, c: int, world, wnp, faces, rc: Raycaster, rng) -> torch.Tensor:
@@ -247,7 +250,7 @@ def fit(cfg, workdir: Path, key: str, progress=None) -> dict:
     (workdir / "optim").mkdir(exist_ok=True)
     init = read_init(workdir)
     code, sim = _params(init.sim, init.code, cfg)
-    prob.log_scale0 = sim.log_scale.detach().clone()
+    prob.log_scale0, prob.code0 = sim.log_scale.detach().clone(), init.code.detach().clone()
     base = offsets = edges0 = None
     if lc.variant == "vertices":
         v0, faces = decoder_mesh(prob.prior, init.code, lc.resolution)
@@ -256,7 +259,7 @@ def fit(cfg, workdir: Path, key: str, progress=None) -> dict:
         edges, _ = meshops.mesh_edges(faces)
         edges0 = (edges, float(meshops.edge_lengths(base[0], edges).mean()))
         code.requires_grad_(False)
-    groups = [{"params": [code], "base_lr": cfg.optim.lr_code},
+    groups = [{"params": [code], "base_lr": lc.lr_code},
               {"params": [sim.log_scale, sim.rot], "base_lr": cfg.optim.lr_sim},
               {"params": [sim.trans], "base_lr": cfg.optim.lr_sim * float(sim.scale.detach())}]
     if offsets is not None:
