@@ -1,6 +1,7 @@
 """The Lin et al.-style baseline (``method=lin``): the mesh pieces against closed forms and
 finite differences, a known translation recovered from a photographed pair, and the method
 and DIST's photometric-only mode end to end."""
+import csv
 import json
 import math
 
@@ -177,3 +178,28 @@ def test_dist_photometric_alone_runs_without_masks(scene, tmp_path):  # noqa: F8
     assert all(math.isfinite(v) for v in photo) and max(photo) > 0
     rep = json.loads((work / "report.json").read_text())
     assert rep["stages"]["observe"]["masks"] is False and rep["chamfer_x1000"] > 0
+
+
+def test_lin_resumed_from_a_checkpoint_ends_where_an_uninterrupted_run_does(scene, tmp_path):  # noqa: F811
+    src, prior = scene
+    args = [src, f"prior_dir={prior}", *FAST, "method=lin", "lin.variant=vertices", "lin.resolution=24", "lin.w_mask=1",
+            "optim.views_per_step=2", "optim.iters=8", "optim.ckpt_every=4"]
+    ref, work = tmp_path / "ref", tmp_path / "cut"
+    assert _cli(*args, f"workdir={ref}").returncode == 0
+    assert _cli(*args, f"workdir={work}").returncode == 0
+    # As if killed after step 4: the checkpoint before the last, no result, the stage not done.
+    (work / "optim" / "ckpt.prev.pt").replace(work / "optim" / "ckpt.pt")
+    for f in ("optim/result.json", "optimize.done.json", "export.done.json"):
+        (work / f).unlink()
+    r = _cli(*args, f"workdir={work}")
+    assert r.returncode == 0, r.stderr[-2000:]
+    a, b = (json.loads((d / "optim" / "result.json").read_text()) for d in (ref, work))
+    assert a["sim3"] == b["sim3"]
+    rows = []
+    for d in (ref, work):
+        with open(d / "optim" / "log.csv") as f:
+            rows.append([{k: v for k, v in r.items() if k != "seconds"} for r in csv.DictReader(f)])
+    assert len(rows[1]) == 8 and rows[0] == rows[1]  # steps 5-8 again, the same losses
+    assert len({r["loss"] for r in rows[1]}) > 1
+    va, vb = (trimesh.load(d / "optim" / "mesh_canonical.ply", process=False).vertices for d in (ref, work))
+    assert np.abs(va - vb).max() < 1e-9

@@ -159,13 +159,13 @@ class LinProblem:
             raise InputError(Path(cfg.input), "lin.w_mask > 0 fits the silhouette: the input has no masks/ "
                                               "(or observe.masks=none)")
         self.prior = load_prior(cfg.prior_ref)
-        self.outlines = None
+        self.outlines: dict[int, torch.Tensor] = {}
 
-    def outline(self, v: int, rng) -> torch.Tensor:
-        if self.outlines is None:
-            self.outlines = {}
+    def outline(self, v: int) -> torch.Tensor:
+        """View v's mask outline points [K, 2] (drawn once, seeded by the view: a resumed run
+        sees the same ones)."""
         if v not in self.outlines:
-            self.outlines[v] = torch.tensor(mask_outline(self.masks[v], 1000, rng))
+            self.outlines[v] = torch.tensor(mask_outline(self.masks[v], 1000, np.random.default_rng(v)))
         return self.outlines[v]
 
     def mesh(self, code: torch.Tensor, base: tuple | None, offsets: torch.Tensor | None):
@@ -202,7 +202,7 @@ class LinProblem:
                 photo.append(loss)
             if self.masks is not None:
                 for c in (a, b):
-                    sil.append(self._silhouette(c, world, wnp, faces, rc, rng))
+                    sil.append(self._silhouette(c, world, wnp, faces, rc))
         zero = world.sum() * 0
         terms["photo"] = lc.w_photo * (torch.stack(photo).mean() if photo else zero)
         if self.masks is not None:
@@ -218,7 +218,7 @@ class LinProblem:
         terms["scale"] = -lc.w_scale * (sim.log_scale - self.log_scale0).sum()
         return sum(terms.values()), {k: float(v) for k, v in terms.items()}, used / max(covered, 1)
 
-    def _silhouette(self, c: int, world, wnp, faces, rc: Raycaster, rng) -> torch.Tensor:
+    def _silhouette(self, c: int, world, wnp, faces, rc: Raycaster) -> torch.Tensor:
         """2D Chamfer (in units of the image's longer side) between the visible rim edges'
         midpoints of the mesh in view ``c`` and the mask's outline."""
         cam = self.cams[[c]]
@@ -230,7 +230,7 @@ class LinProblem:
             mid = mid[torch.as_tensor(keep)]
         uv, _ = cam.project(mid[None])
         side = float(max(cam.size))
-        return chamfer_2d(uv[0] / side, self.outline(c, rng) / side)
+        return chamfer_2d(uv[0] / side, self.outline(c) / side)
 
 
 def _state(code, sim, offsets) -> dict:
