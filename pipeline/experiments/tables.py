@@ -675,13 +675,15 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="dist-tables", description=__doc__.split("\n")[0],
                                  epilog="Details: docs/tables.md", formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("name", choices=[*NAMES, "all"])
-    ap.add_argument("--quick", action="store_true", help="3 shapes a category, levels dense/100/20, noise 10 degrees")
+    ap.add_argument("--quick", action="store_true", help="3 shapes a category, levels dense/100/20, noise 10 degrees; "
+                                                         "video: 1 shape a category, COLMAP for dist_mask only")
     ap.add_argument("--jobs", type=int, default=2, help="scenes reconstructed side by side (one thread each)")
     ap.add_argument("--out", help="where the tables go (default: docs/tables; --quick: docs/tables/quick)")
     ap.add_argument("--work", default="outputs/tables", help="scenes and runs (resumable; default: outputs/tables)")
-    ap.add_argument("--categories", nargs="+", choices=CATEGORIES + VIDEO_CATEGORIES,
+    ap.add_argument("--categories", nargs="+", choices=list(dict.fromkeys(CATEGORIES + VIDEO_CATEGORIES)),
                     help="a subset of sofa, plane, table (video: chair, plane, car)")
-    ap.add_argument("--n", type=int, default=10, help="sparse depth: held-out procedural shapes a category (default 10)")
+    ap.add_argument("--n", type=int, default=10,
+                    help="sparse depth and video: held-out procedural shapes a category (default 10)")
     ap.add_argument("--n-camera", type=int, default=5, help="camera: held-out shapes a category (default 5)")
     ap.add_argument("--levels", nargs="+", help="sparse depth: these levels only (e.g. dense 20)")
     ap.add_argument("--noises", nargs="+", type=float, help="camera: these pose noises only (degrees)")
