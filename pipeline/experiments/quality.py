@@ -19,8 +19,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
-import subprocess
 import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -30,13 +28,9 @@ from omegaconf import OmegaConf
 
 from ..formats import read_report
 from ..priors.load import MODELS
+from .common import fmt as _f, median as _median, prior_figures, run_logged as _run, tool as _bin
 
 MODES = {"true cameras": "given", "COLMAP": "intrinsics"}  # mode -> the scene's cameras setting
-
-
-def _run(cmd: list[str], log: Path) -> int:
-    with open(log, "w") as f:
-        return subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT).returncode
 
 
 def _tag(category: str, seed: int, mode: str) -> str:
@@ -51,16 +45,15 @@ def one(category: str, seed: int, mode: str, work: Path, overrides: list[str], s
     done = run / "quality.json"
     if done.exists():
         return json.loads(done.read_text())
-    bin_dir = Path(sys.executable).parent
     if not (scene / "meta.json").exists():
         scene.parent.mkdir(parents=True, exist_ok=True)
-        rc = _run([str(bin_dir / "dist-sim"), f"scene={scene_name}", f"out={scene}", f"shape.category={category}",
+        rc = _run([_bin("dist-sim"), f"scene={scene_name}", f"out={scene}", f"shape.category={category}",
                    f"shape.seed={seed}", f"scene.cameras={MODES[mode]}"], work / "scenes" / f"{tag}.log")
         if rc:
             return {"run": tag, "error": f"dist-sim exited {rc} (see {work / 'scenes' / f'{tag}.log'})"}
     run.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    rc = _run([str(bin_dir / "dist-recon"), str(scene), f"prior={category}", f"workdir={run}", *overrides],
+    rc = _run([_bin("dist-recon"), str(scene), f"prior={category}", f"workdir={run}", *overrides],
               run / "dist-recon.log")
     seconds = time.perf_counter() - t0
     if rc:
@@ -76,16 +69,12 @@ def one(category: str, seed: int, mode: str, work: Path, overrides: list[str], s
 
 def ceiling(category: str, seeds: list[int]) -> list[float]:
     """The prior's dense-sample reconstructions of these held-out shapes (its report.json)."""
-    per = json.loads((MODELS / category / "report.json").read_text())["chamfer_x1000"]["test"]["per_shape"]
+    per = prior_figures(category)["ceiling"]
     return [per[f"{category}-{s:05d}"] for s in seeds if f"{category}-{s:05d}" in per]
 
 
-def _median(v: list[float]) -> float | None:
-    return statistics.median(v) if v else None
-
-
 def table(results: list[dict], ceilings: dict[str, list[float]]) -> str:
-    f = lambda v, d=3: "n/a" if v is None else f"{v:.{d}f}"  # noqa: E731
+    f = _f
     ratio = lambda a, b: f"{a / b:.2f}x" if a and b else "n/a"  # noqa: E731
     lines = ["| category | shapes | ceiling (dense SDF) | true cameras | ratio to ceiling | COLMAP | "
              "ratio to true cameras | seconds per video (true / COLMAP) | COLMAP frames registered |",

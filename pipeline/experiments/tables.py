@@ -50,8 +50,6 @@ import csv
 import hashlib
 import json
 import shutil
-import statistics
-import subprocess
 import sys
 import time
 import zlib
@@ -60,6 +58,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..stages.contract import done_summary
+from .common import fmt as _f, median as _median, prior_figures, run_logged as _run, tool as _bin
 
 NAMES = ("sparse_depth", "camera", "renderer", "video")
 LEVELS, QUICK_LEVELS = ["dense", "50%", "10%", "100", "50", "20"], ["dense", "100", "20"]
@@ -139,18 +138,6 @@ def held_out(category: str, n: int, work: Path, real: bool = True) -> list[Shape
     return out
 
 
-def _run(cmd: list[str], log: Path) -> int:
-    log.parent.mkdir(parents=True, exist_ok=True)
-    with open(log, "a") as f:
-        f.write("$ " + " ".join(cmd) + "\n")
-        f.flush()
-        return subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT).returncode
-
-
-def _bin(name: str) -> str:
-    return str(Path(sys.executable).parent / name)
-
-
 def simulate(shape: Shape, scene: Path, preset: str, extra: list[str], log: Path) -> None:
     """dist-sim the scene once (deterministic: a rerun finds it)."""
     if (scene / "meta.json").exists():
@@ -183,28 +170,7 @@ def job_seconds(job: Path) -> float:
     return round(sum((done_summary(job, s.NAME) or {}).get("seconds", 0.0) for s in REGISTRY if s.NAME != "evaluate"), 2)
 
 
-def _median(v):
-    v = [x for x in v if x is not None]
-    return statistics.median(v) if v else None
-
-
-def _f(v, d=3):
-    return "n/a" if v is None else f"{v:.{d}f}"
-
-
 # -- sparse depth ---------------------------------------------------------------------------
-
-def prior_figures(category: str) -> dict:
-    """The prior's own evaluation per shape: dense-SDF fit (ceiling) and code 0 (mean shape),
-    and its seconds per fit."""
-    from ..priors.load import MODELS
-
-    rep = json.loads((MODELS / category / "report.json").read_text())
-    c = rep["chamfer_x1000"]
-    return {"ceiling": {**c["test"]["per_shape"], **c.get("validation", {}).get("per_shape", {})},
-            "mean_shape": {**c["mean shape"]["per_shape"], **c.get("mean shape (validation)", {}).get("per_shape", {})},
-            "seconds": rep.get("fit_seconds_per_shape")}
-
 
 def recorded(out: Path, name: str, key: str) -> dict[tuple[str, str], list[dict]]:
     """The rows of ``<out>/<name>.json`` by (category, shape) when it was made with the same
