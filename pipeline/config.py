@@ -51,6 +51,9 @@ class PosesConfig:
     overlap: int = 10  # sequential matching window
     focal_prior: float = 1.2  # focal = this * longer side when no intrinsics are given
     threads: int = 1  # COLMAP threads (extraction, matching, mapping); 1 with the seed: repeatable poses
+    # The lens COLMAP fits, one for all frames: pinhole | simple_radial (k1) | radial (k1, k2)
+    # | opencv (k1, k2, p1, p2). Phones: simple_radial. Distortion the input states is used as is.
+    camera_model: str = "pinhole"
 
 
 @dataclass
@@ -223,6 +226,8 @@ class ReconConfig:
                                                  "each at least 0, together at most 1")
         for key, value, allowed in (("method", self.method, ("dist", "deepsdf", "lin")),
                                     ("lin.variant", self.lin.variant, ("code", "vertices")),
+                                    ("poses.camera_model", self.poses.camera_model,
+                                     ("pinhole", "simple_radial", "radial", "opencv")),
                                     ("observe.masks", self.observe.masks, ("given", "none")),
                                     ("deepsdf.bf16", str(self.deepsdf.bf16).lower(), ("auto", "on", "off"))):
             if value not in allowed:

@@ -175,9 +175,14 @@ def read_frame_index(workdir: Path) -> FrameIndex:
         raise InputError(path, "not a frames.json written by ingest (rerun with force=[ingest])") from None
 
 
+UNDISTORTED = "frames_undistorted"  # written by poses when the lens distorts
+
+
 def read_frame(workdir: Path, name: str, rgb: bool = False) -> np.ndarray:
-    """The ingested frame ``name`` [H, W, 3] uint8 (BGR, or RGB with ``rgb``)."""
-    img = read_image(Path(workdir) / "frames" / f"{name}.png")
+    """The ingested frame ``name`` [H, W, 3] uint8 (BGR, or RGB with ``rgb``), undistorted
+    where poses found lens distortion."""
+    folder = Path(workdir) / UNDISTORTED
+    img = read_image((folder if folder.is_dir() else Path(workdir) / "frames") / f"{name}.png")
     return np.ascontiguousarray(img[..., ::-1]) if rgb else img
 
 
@@ -197,6 +202,9 @@ class CameraFile:
     R: np.ndarray | None = None  # [N, 3, 3]
     t: np.ndarray | None = None  # [N, 3]
     source: str | None = None  # who made the poses: given, colmap, colmap_model, nerfstudio
+    # Lens distortion of every frame, OpenCV's [k1, k2, p1, p2, k3]; None: pinhole. In the
+    # work dir's cameras.json it says the frames were undistorted into ``frames_undistorted/``.
+    distortion: np.ndarray | None = None
 
     @property
     def posed(self) -> bool:
@@ -224,7 +232,8 @@ def _intrinsics(v, path, what: str) -> np.ndarray:
 
 def read_cameras(path: Path, known: set[str] | None = None) -> CameraFile:
     """``cameras.json`` checked: positive size and focal lengths, rotations, and (with
-    ``known``) frame names among the input frames."""
+    ``known``) frame names among the input frames. ``distortion``, when present, is OpenCV's
+    [k1, k2, p1, p2] or [k1, k2, p1, p2, k3], shared by all frames."""
     doc = read_json(path)
     try:
         W, H = int(doc["width"]), int(doc["height"])
@@ -236,6 +245,14 @@ def read_cameras(path: Path, known: set[str] | None = None) -> CameraFile:
     frames = doc.get("frames") or []
     if not isinstance(frames, list):
         raise InputError(path, "'frames' must be a list")
+    dist = None
+    if doc.get("distortion") is not None:
+        n = len(doc["distortion"]) if isinstance(doc["distortion"], list) else 0
+        if n not in (4, 5):
+            raise InputError(path, "'distortion' must be OpenCV's [k1, k2, p1, p2] or [k1, k2, p1, p2, k3]")
+        dist = np.zeros(5)
+        dist[:n] = finite_array(doc["distortion"], (n,), path, "distortion")
+        dist = dist if np.any(dist != 0) else None
     names, Ks, Rs, ts = [], [], [], []
     for f in frames:
         if not isinstance(f, dict) or "name" not in f or "R" not in f or "t" not in f:
@@ -250,19 +267,23 @@ def read_cameras(path: Path, known: set[str] | None = None) -> CameraFile:
         Rs.append(_rotation(f["R"], path, f"R of frame {name}"))
         ts.append(finite_array(f["t"], (3,), path, f"t of frame {name}"))
     if not names:
-        return CameraFile(W, H, K, [], source=doc.get("source"))
-    return CameraFile(W, H, K, names, np.stack(Ks), np.stack(Rs), np.stack(ts), doc.get("source"))
+        return CameraFile(W, H, K, [], source=doc.get("source"), distortion=dist)
+    return CameraFile(W, H, K, names, np.stack(Ks), np.stack(Rs), np.stack(ts), doc.get("source"), dist)
 
 
-def write_cameras(path: Path, cams: dc.Camera, names: list[str] | None, source: str | None = None) -> None:
+def write_cameras(path: Path, cams: dc.Camera, names: list[str] | None, source: str | None = None,
+                  distortion: np.ndarray | None = None) -> None:
     """``cams`` [N] as cameras.json; ``names=None`` writes the intrinsics only (poses
-    unknown). A frame carries its own K only where it differs from the first's."""
+    unknown). A frame carries its own K only where it differs from the first's;
+    ``distortion`` [5] (OpenCV's order) is written when given."""
     H, W = cams.size
     K = cams.K.detach().double()
     shared = bool(torch.all(K == K[0]))
     doc = {"width": W, "height": H, "K": K[0].tolist()}
     if source is not None:
         doc["source"] = source
+    if distortion is not None:
+        doc["distortion"] = [float(v) for v in distortion]
     if names is not None:
         R, t = cams.R.detach().double(), cams.t.detach().double()
         doc["frames"] = [{"name": n, "R": R[i].tolist(), "t": t[i].tolist(), **({} if shared else {"K": K[i].tolist()})}

@@ -270,7 +270,7 @@ def test_colmap_poses_repeat_exactly_for_the_same_frames(tmp_path):
         (wd / "frames").mkdir(parents=True)
         for f in frames:
             shutil.copy(f, wd / "frames" / f.name)
-        got, pts = poses.run_colmap(cfg, wd, [f.stem for f in frames], size, None)
+        got, _, pts = poses.run_colmap(cfg, wd, [f.stem for f in frames], size, None)
         assert len(got) >= 8 and len(pts) > 100
         centres.append({n: -R.T @ t for n, (K, R, t) in got.items()})
     assert centres[0].keys() == centres[1].keys()

@@ -26,12 +26,12 @@ def clear_outputs(out: Path) -> None:
             p.unlink()
 
 
-def write_gt(out: Path, mesh, cams: Camera, names: list[str]) -> None:
+def write_gt(out: Path, mesh, cams: Camera, names: list[str], distortion=None) -> None:
     gt = out / "gt"
     gt.mkdir(parents=True, exist_ok=True)
     export_mesh(gt / "mesh_canonical.ply", mesh.canonical, mesh.faces)
     write_similarity(gt / "sim3.json", Similarity(mesh.scale, mesh.R, mesh.t))
-    write_cameras(gt / CAMERAS, cams, names)
+    write_cameras(gt / CAMERAS, cams, names, distortion=distortion)
 
 
 def write_frames(seq, image_format: str) -> dict[str, int]:

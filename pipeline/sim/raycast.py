@@ -100,13 +100,18 @@ class RayCaster:
             o3d.core.Tensor(mesh.world.astype(np.float32)), o3d.core.Tensor(mesh.faces.astype(np.uint32))
         )
 
-    def cast(self, cam: Camera) -> Hits:
-        """One view (``cam.B == 1``): rays through every pixel centre."""
+    def cast(self, cam: Camera, dirs_cam: np.ndarray | None = None) -> Hits:
+        """One view (``cam.B == 1``): rays through every pixel centre of the pinhole camera,
+        or along ``dirs_cam`` [H*W, 3] (camera frame, row-major pixels; a distorting lens)."""
         assert cam.B == 1, "cast one view at a time"
         H, W = cam.size
-        with torch.no_grad():
-            o, d, dz = cam.rays()
-        d = d[0].double().numpy()
+        if dirs_cam is None:
+            with torch.no_grad():
+                o, d, dz = cam.rays()
+            d = d[0].double().numpy()
+        else:
+            u = dirs_cam / np.linalg.norm(dirs_cam, axis=1, keepdims=True)
+            d, dz = u @ cam.R[0].double().numpy(), u[None, :, 2]  # world = R^T u, as rows
         o = cam.centers[0].double().numpy()
         rays = np.concatenate([np.broadcast_to(o, d.shape), d], axis=1).astype(np.float32)
         ans = self.scene.cast_rays(self._o3d.core.Tensor(rays))
@@ -116,7 +121,7 @@ class RayCaster:
         return Hits(
             origin=o,
             dirs=d.reshape(H, W, 3),
-            dz=dz[0].double().numpy().reshape(H, W),
+            dz=np.asarray(dz[0], dtype=np.float64).reshape(H, W),
             t=ans["t_hit"].numpy().astype(np.float64).reshape(H, W),
             face=face.reshape(H, W),
             bary=ans["primitive_uvs"].numpy().astype(np.float64).reshape(H, W, 2),

@@ -92,8 +92,9 @@ def _write(seq: Sequence) -> dict:
     mode = seq.scene.cameras
     if mode != "hidden":
         cams = seq.written_cameras if mode == "given" else seq.cameras
-        write_cameras(seq.out / CAMERAS, cams, names if mode == "given" else None)
-    write_gt(seq.out, seq.mesh, seq.cameras, names)
+        write_cameras(seq.out / CAMERAS, cams, names if mode == "given" else None,
+                      distortion=seq.distortion if seq.distortion_stated else None)
+    write_gt(seq.out, seq.mesh, seq.cameras, names, seq.distortion)
     if seq.video is not None:
         counts["video"] = seq.video.name
     return counts

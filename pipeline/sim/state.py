@@ -46,6 +46,10 @@ class Sequence:
     video: Optional[Path] = None  # set by the video effect; images/ is then not written
     depth_format: str = "png"  # set by the depth effect: png (uint16 mm) or npy (float m)
     notes: dict = field(default_factory=dict)  # effect name -> facts for meta.json
+    # Set by lens_distortion: OpenCV's [k1, k2, p1, p2, k3] (gt/cameras.json states them) and
+    # whether the input's cameras.json states them too.
+    distortion: Optional[np.ndarray] = None
+    distortion_stated: bool = False
 
     @property
     def size(self) -> tuple[int, int]:

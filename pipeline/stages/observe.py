@@ -3,7 +3,8 @@
 Masks: PNG, nonzero = object (``observe.masks=none`` leaves them out: DIST on depth alone).
 Depth: 16-bit PNG in millimetres (0 = missing) or ``.npy`` in metres (0 or NaN = missing).
 Both are matched to frames by file stem, must cover every frame and have the frames' source size, and are resampled (nearest) to the ingested size. Optional
-sparsification for experiments (``cfg.observe.depth_keep``: ``dense``, ``"10%"`` or a point
+Where poses found lens distortion, both are undistorted (as the frames were) before the
+optional sparsification for experiments (``cfg.observe.depth_keep``: ``dense``, ``"10%"`` or a point
 count per frame, as in DIST's sparse-depth table).
 """
 from __future__ import annotations
@@ -13,6 +14,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from .. import lens
 from ..errors import InputError
 from ..formats import (CAMERAS, read_cameras, read_depth, read_frame_index, read_mask, read_observations,
                        write_observations)
@@ -67,19 +69,21 @@ def sparsify(depth: np.ndarray, keep, seed: int) -> np.ndarray:
     return out
 
 
-def _observe(cfg, frames: list[dict], mfiles, dfiles, size_src, size, workdir: Path) -> dict:
+def _observe(cfg, frames: list[dict], mfiles, dfiles, size_src, size, workdir: Path, cams) -> dict:
     src = Path(cfg.input)
     colour_only = cfg.method == "lin" or cfg.optim.w_photo > 0  # frames compared with each other
     if not (mfiles or dfiles or colour_only):
         raise InputError(src, "no masks/ and no depth/: nothing to fit the shape to (observation=photometric "
                               "fits the colours alone)")
     summary = {"masks": bool(mfiles), "depth": bool(dfiles)}
+    maps = None if cams.distortion is None else lens.undistort_maps(cams.K, cams.distortion, size)
+    fix = (lambda a, kind: a) if maps is None else (lambda a, kind: lens.undistort(a, maps, kind))  # noqa: E731
     masks = depth = None
     if mfiles:
-        masks = np.stack([_mask(p, size_src, size) for p in _match(mfiles, frames, src / "masks")])
+        masks = np.stack([fix(_mask(p, size_src, size), "mask") for p in _match(mfiles, frames, src / "masks")])
         summary["mask_fraction"] = round(float(masks.mean()), 4)
     if dfiles:
-        depth = np.stack([_resized(read_depth(p), p, "depth", size_src, size)
+        depth = np.stack([fix(_resized(read_depth(p), p, "depth", size_src, size), "depth")
                           for p in _match(dfiles, frames, src / "depth")])
         depth = sparsify(depth, cfg.observe.depth_keep, cfg.seed)
         summary["depth_pixels"] = int((depth > 0).sum())
@@ -94,15 +98,17 @@ def run(cfg, workdir: Path, progress=None) -> StageResult:
     workdir = Path(workdir)
     src = Path(cfg.input)
     index = read_frame_index(workdir)
-    names = read_cameras(workdir / CAMERAS).names
+    cams = read_cameras(workdir / CAMERAS)
+    names = cams.names
     by_name = {f["name"]: f for f in index.frames}
     frames = [by_name[n] for n in names]
     mfiles = _files(src / "masks", (".png", ".jpg")) if cfg.observe.masks == "given" else {}
     dfiles = _files(src / "depth", (".png", ".npy"))
-    key = settings_hash(cfg.observe, names, index.size, {k: p.stat().st_mtime_ns for k, p in {**mfiles, **dfiles}.items()})
+    dist = None if cams.distortion is None else cams.distortion.tolist()
+    key = settings_hash(cfg.observe, names, index.size, dist, {k: p.stat().st_mtime_ns for k, p in {**mfiles, **dfiles}.items()})
     outputs = (["observe/masks.npy"] if mfiles else []) + (["observe/depth.npy"] if dfiles else [])
     return cached(workdir, NAME, key, outputs,
-                  lambda: _observe(cfg, frames, mfiles, dfiles, index.source_size, index.size, workdir))
+                  lambda: _observe(cfg, frames, mfiles, dfiles, index.source_size, index.size, workdir, cams))
 
 
 def observations(workdir: Path) -> tuple[np.ndarray | None, np.ndarray | None]:

@@ -7,19 +7,29 @@ incremental mapping, the largest model kept). pycolmap always gets intrinsics: t
 ``cameras.json`` when given, else a focal-length prior refined by bundle adjustment, since
 pycolmap 4.2.1 crashed on this CPU (in poselib's shared-focal relative pose) when the focal
 length was unknown. COLMAP's own log goes to ``colmap/colmap.log``.
+
+Lens distortion (``poses.camera_model``: pinhole, simple_radial, radial, opencv) is one
+camera shared by all frames; COLMAP refines its coefficients in bundle adjustment unless the
+input states them (``distortion`` in cameras.json, nerfstudio's ``k1..p2``, a COLMAP model's
+camera), which are then held fixed. Frames with distortion are undistorted once here into
+``frames_undistorted/`` (same K): every later stage sees a pinhole camera.
 """
 from __future__ import annotations
 
 from pathlib import Path
+
+import shutil
 
 import numpy as np
 import torch
 
 import dist_core as dc
 
+from .. import lens
 from ..console import native_output_to
 from ..errors import InputError
-from ..formats import CAMERAS, finite_array, read_cameras, read_frame_index, read_json, write_cameras
+from ..formats import (CAMERAS, UNDISTORTED, finite_array, read_cameras, read_frame_index, read_image, read_json,
+                       write_cameras, write_image)
 from .contract import StageResult, cached, input_text, settings_hash
 
 NAME = "poses"
@@ -34,13 +44,21 @@ def from_cameras_json(path: Path, known: set[str], scale: float, source_size: li
     if [cf.width, cf.height] != list(source_size):
         raise InputError(path, f"is for {cf.width}x{cf.height} images, the frames are {source_size[0]}x{source_size[1]}")
     if not cf.posed:
-        return cf.K * scale, None
-    return cf.K * scale, {n: (cf.Ks[i] * scale, cf.R[i], cf.t[i]) for i, n in enumerate(cf.names)}
+        return cf.K * scale, None, cf.distortion
+    return cf.K * scale, {n: (cf.Ks[i] * scale, cf.R[i], cf.t[i]) for i, n in enumerate(cf.names)}, cf.distortion
 
 
 def from_nerfstudio(path: Path, known: set[str], scale: float):
-    """nerfstudio's camera-to-world in OpenGL axes (y up, z back) -> OpenCV world-to-camera."""
+    """nerfstudio's camera-to-world in OpenGL axes (y up, z back) -> OpenCV world-to-camera,
+    and its distortion ``k1, k2, k3, p1, p2`` (top level: one camera for all frames)."""
     doc = read_json(path)
+    if str(doc.get("camera_model", "OPENCV")).upper() not in ("OPENCV", "PINHOLE"):
+        raise InputError(path, f"camera_model {doc['camera_model']!r} is not supported (OPENCV or PINHOLE)")
+    if any(f.get(k) not in (None, 0) for f in doc.get("frames", []) if isinstance(f, dict) for k in lens.ORDER):
+        raise InputError(path, "per-frame distortion is not supported: give k1..p2 once, at the top level")
+    if doc.get("k4") not in (None, 0):
+        raise InputError(path, "k4 (fisheye) is not supported")
+    dist = lens.coefficients({k: finite_array([doc.get(k, 0.0)], (1,), path, k)[0] for k in lens.ORDER})
     by_stem = {}
     for f in doc.get("frames", []):
         if not isinstance(f, dict) or "file_path" not in f or "transform_matrix" not in f:
@@ -54,26 +72,34 @@ def from_nerfstudio(path: Path, known: set[str], scale: float):
     unknown = set(by_stem) - known
     if unknown:
         raise InputError(path, f"names frame {sorted(unknown)[0]!r}, which is not among the input frames")
-    return by_stem
+    return by_stem, dist
 
 
-def _model_poses(rec, names: list[str], scale: float):
+def _model_poses(rec, names: list[str], scale: float, where: Path):
+    """Poses by frame stem from a pycolmap Reconstruction and the distortion of its camera
+    (one for all frames, as this pipeline models a video)."""
     by_name = {Path(n).stem: n for n in names}
-    poses = {}
+    poses, dists = {}, []
     for img in rec.images.values():
         stem = Path(img.name).stem
         if stem not in by_name or not img.has_pose:
             continue
-        Kc = np.asarray(rec.cameras[img.camera_id].calibration_matrix())
-        fx, fy, cx, cy = Kc[0, 0], Kc[1, 1], Kc[0, 2], Kc[1, 2]
+        cam = rec.cameras[img.camera_id]
+        K, d = lens.from_colmap(cam.model.name, cam.params, where)
+        dists.append(np.zeros(5) if d is None else d)
         T = img.cam_from_world().matrix()
-        poses[stem] = (np.array([fx, fy, cx, cy]) * scale, np.asarray(T[:3, :3]), np.asarray(T[:3, 3]))
-    return poses
+        poses[stem] = (K * scale, np.asarray(T[:3, :3]), np.asarray(T[:3, 3]))
+    if dists and np.ptp(np.stack(dists), axis=0).max() > 1e-9:
+        raise InputError(where, "frames have different lens distortion: one camera per video is supported")
+    return poses, (lens.coefficients(dict(zip(lens.ORDER, dists[0]))) if dists else None)
 
 
-def run_colmap(cfg, workdir: Path, names: list[str], size: tuple[int, int], K_known, images: str = "frames"):
+def run_colmap(cfg, workdir: Path, names: list[str], size: tuple[int, int], K_known, images: str = "frames",
+               dist_known=None):
     """pycolmap SfM on the frames in ``workdir/images`` of ``size`` (W, H), with intrinsics
-    ``K_known`` [4] at that size or a guess -> (poses by name, K at that size; points [P, 3])."""
+    ``K_known`` [4] at that size or a guess, and distortion ``dist_known`` [5] (held fixed)
+    or ``cfg.poses.camera_model``'s refined from zero -> (poses by name, K at that size;
+    distortion [5] or None; points [P, 3])."""
     import pycolmap
 
     col = workdir / "colmap"
@@ -88,7 +114,9 @@ def run_colmap(cfg, workdir: Path, names: list[str], size: tuple[int, int], K_kn
     pycolmap.logging.set_log_destination(pycolmap.logging.INFO, str(col / "colmap.log."))
     W, H = size
     K = K_known if K_known is not None else np.array([cfg.poses.focal_prior * max(W, H)] * 2 + [W / 2, H / 2])
-    reader = pycolmap.ImageReaderOptions(camera_model="PINHOLE", camera_params=",".join(f"{v:.6f}" for v in K))
+    model = "OPENCV" if dist_known is not None else lens.CAMERA_MODELS[cfg.poses.camera_model]
+    params = lens.colmap_params(model, K, dist_known)
+    reader = pycolmap.ImageReaderOptions(camera_model=model, camera_params=",".join(f"{v:.9g}" for v in params))
     db = col / "database.db"
     # A fixed seed and one thread for extraction, matching and mapping: the same frames give
     # the same poses on every run (with threads, the demo's camera centres moved by ~0.2 units
@@ -96,7 +124,7 @@ def run_colmap(cfg, workdir: Path, names: list[str], size: tuple[int, int], K_kn
     pycolmap.set_random_seed(int(cfg.seed))
     threads = int(cfg.poses.threads)
     opts = pycolmap.IncrementalPipelineOptions(ba_refine_focal_length=K_known is None, ba_refine_principal_point=False,
-                                               ba_refine_extra_params=False, random_seed=int(cfg.seed),
+                                               ba_refine_extra_params=dist_known is None and model != "PINHOLE", random_seed=int(cfg.seed),
                                                num_threads=threads)
     extraction = pycolmap.FeatureExtractionOptions(num_threads=threads)
     matching = pycolmap.FeatureMatchingOptions(num_threads=threads)
@@ -116,14 +144,31 @@ def run_colmap(cfg, workdir: Path, names: list[str], size: tuple[int, int], K_kn
     rec = max(models.values(), key=lambda m: m.num_reg_images())
     rec.write(str(col / "sparse"))
     pts = np.array([p.xyz for p in rec.points3D.values()], dtype=np.float64).reshape(-1, 3)
-    return _model_poses(rec, names, 1.0), pts
+    poses, dist = _model_poses(rec, names, 1.0, col / "sparse")
+    return poses, dist, pts
+
+
+def undistort_frames(workdir: Path, names: list[str], K: np.ndarray, dist: np.ndarray | None, size) -> None:
+    """``frames/`` -> ``frames_undistorted/`` (same K [4] at the ingested ``size`` (W, H));
+    none without distortion, and a stale folder from an earlier run removed."""
+    out = workdir / UNDISTORTED
+    if out.exists():
+        shutil.rmtree(out)
+    if dist is None or not (workdir / "frames").is_dir():
+        return
+    maps = lens.undistort_maps(K, dist, size)
+    tmp = workdir / (UNDISTORTED + ".partial")  # readers switch folders only once it is whole
+    tmp.mkdir(exist_ok=True)
+    for n in names:
+        write_image(tmp / f"{n}.png", lens.undistort(read_image(workdir / "frames" / f"{n}.png"), maps, "image"))
+    tmp.rename(out)
 
 
 def _poses(cfg, workdir: Path, index, known: set[str]) -> dict:
     src, names, scale = Path(cfg.input), index.names, index.scale
-    K_known, poses, pts, source = None, None, None, None
+    K_known, poses, pts, source, dist = None, None, None, None, None
     if (src / CAMERAS).exists():
-        K_known, poses = from_cameras_json(src / CAMERAS, known, scale, index.source_size)
+        K_known, poses, dist = from_cameras_json(src / CAMERAS, known, scale, index.source_size)
         source = "given" if poses else None
     if poses is None:
         model = next((d for d in (src / "sparse" / "0", src / "sparse") if (d / "images.bin").exists()
@@ -131,15 +176,16 @@ def _poses(cfg, workdir: Path, index, known: set[str]) -> dict:
         if model is not None:
             import pycolmap
 
-            poses, source = _model_poses(pycolmap.Reconstruction(str(model)), names, scale), "colmap_model"
+            poses, dist = _model_poses(pycolmap.Reconstruction(str(model)), names, scale, model)
+            source = "colmap_model"
         elif (src / "transforms.json").exists():
-            poses, source = from_nerfstudio(src / "transforms.json", known, scale), "nerfstudio"
+            (poses, dist), source = from_nerfstudio(src / "transforms.json", known, scale), "nerfstudio"
         elif not index.colour:
             raise InputError(src, "no colour frames for COLMAP (depth or masks alone): give the poses in cameras.json")
         else:  # on the larger frames ingest kept for features, if any; K scaled to and fro
             f = index.sfm_scale / scale if index.sfm_scale else 1.0
-            poses, pts = run_colmap(cfg, workdir, names, index.sfm_size, None if K_known is None else K_known * f,
-                                    index.sfm_dir)
+            poses, dist, pts = run_colmap(cfg, workdir, names, index.sfm_size,
+                                          None if K_known is None else K_known * f, index.sfm_dir, dist)
             poses = {n: (K / f, R, t) for n, (K, R, t) in poses.items()}
             source = "colmap"
     used = [n for n in names if n in poses]
@@ -149,13 +195,19 @@ def _poses(cfg, workdir: Path, index, known: set[str]) -> dict:
         where = workdir / "colmap" if source == "colmap" else src
         raise InputError(where, f"only {len(used)} of {len(names)} frames have poses ({source}); at least {need} needed")
     f64 = lambda k: torch.tensor(np.stack([poses[n][k] for n in used]), dtype=torch.float64)  # noqa: E731
-    write_cameras(workdir / CAMERAS, dc.Camera(f64(0), f64(1), f64(2), (index.height, index.width)), used, source)
+    Ks = f64(0)
+    if dist is not None and not torch.all(Ks == Ks[0]):
+        raise InputError(src, "lens distortion with per-frame intrinsics is not supported: one camera per video")
+    if index.colour:
+        undistort_frames(workdir, names, Ks[0].numpy(), dist, index.size)
+    write_cameras(workdir / CAMERAS, dc.Camera(Ks, f64(1), f64(2), (index.height, index.width)), used, source, dist)
     if pts is not None:
         np.save(workdir / "points3D.npy", pts)
     warn = [f"poses: {len(dropped)} of {len(names)} frames have no pose and are left out: "
             f"{', '.join(dropped[:8])}{' ...' if len(dropped) > 8 else ''}"] if dropped else []
     return {"poses_source": source, "frames_used": len(used), "dropped": dropped,
-            "points3D": 0 if pts is None else len(pts), "warnings": warn}
+            "points3D": 0 if pts is None else len(pts), "warnings": warn,
+            "distortion": None if dist is None else [round(float(v), 5) for v in dist]}
 
 
 def run(cfg, workdir: Path, progress=None) -> StageResult:

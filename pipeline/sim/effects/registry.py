@@ -25,14 +25,15 @@ class Effect:
     config: type  # dataclass of the effect's options: scene.params.<name>
     needs: frozenset[str]
     makes: frozenset[str]
+    first: bool = False  # changes the rays every other effect renders: must be listed first
 
 
 REGISTRY: dict[str, Effect] = {}
 
 
-def register(name: str, config: type, needs=(), makes=()):
+def register(name: str, config: type, needs=(), makes=(), first: bool = False):
     def add(fn):
-        REGISTRY[name] = Effect(name, fn, config, frozenset(needs), frozenset(makes))
+        REGISTRY[name] = Effect(name, fn, config, frozenset(needs), frozenset(makes), first)
         return fn
 
     return add
@@ -60,8 +61,11 @@ def plan(scene) -> list[tuple[str, Any]]:
         raise SimConfigError(f"scene.effects lists an effect twice: {list(scene.effects)}")
     have = {"poses"} if scene.cameras == "given" else set()
     steps = []
-    for name in scene.effects:
+    for k, name in enumerate(scene.effects):
         effect = REGISTRY[name]
+        if effect.first and k > 0:
+            raise SimConfigError(f"scene.effects: {name!r} must come first (it changes the rays that "
+                                 f"{scene.effects[0]!r} renders)")
         missing = sorted(effect.needs - have)
         if missing:
             hint = " (it needs scene.cameras=given)" if missing[0] == "poses" else ""
