@@ -99,6 +99,10 @@ class Sim3:
         R = torch.as_tensor(R, dtype=torch.float32)
         return cls(torch.log(torch.tensor([float(s)])), so3_log(R), torch.as_tensor(t, dtype=R.dtype).reshape(3))
 
+    def to(self, device=None) -> "Sim3":
+        """The same similarity with its parameters on ``device`` (new leaf tensors)."""
+        return Sim3(*(p.detach().to(device) for p in (self.log_scale, self.rot, self.trans)))
+
     @property
     def scale(self) -> torch.Tensor:
         return self.log_scale.exp()

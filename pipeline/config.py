@@ -12,6 +12,8 @@ import re
 from dataclasses import dataclass, field
 from typing import Optional
 
+import torch
+
 import dist_core as dc
 from hydra.core.config_store import ConfigStore
 from omegaconf import MISSING, DictConfig
@@ -176,6 +178,8 @@ class ReconConfig:
     # changes the sums, so a run resumed with another count would not end where it would
     # have. null: what a launcher leaves the job (OMP_NUM_THREADS), else every core.
     threads: Optional[int] = 1
+    # Where the tensors live: auto (CUDA when torch sees one, else the CPU), cpu, cuda, cuda:<n>.
+    device: str = "auto"
     force: list[str] = field(default_factory=list)  # stages to rerun even when done, e.g. [optimize,export]
     only: Optional[str] = None  # run this one stage (its inputs must exist), e.g. export
     ingest: IngestConfig = field(default_factory=IngestConfig)
@@ -198,6 +202,7 @@ class ReconConfig:
 
     def check(self) -> None:
         """Values the types allow but nothing can run with: an InputError naming the key."""
+        torch_device(self)
         if self.threads is not None and self.threads < 1:
             raise InputError("threads", f"must be at least 1 (or null: every core), got {self.threads}")
         for key, lo in (("ingest.stride", 1), ("ingest.max_frames", 0), ("ingest.max_side", 0), ("ingest.sfm_max_side", 0),
@@ -246,6 +251,21 @@ class ReconConfig:
 
 
 ConfigStore.instance().store(name="recon_schema", node=ReconConfig)
+
+
+def torch_device(cfg) -> torch.device:
+    """``cfg.device`` as a torch device (``auto``: the first CUDA device when there is one);
+    an InputError naming ``device`` for a value that is not one or a GPU that is not there."""
+    name = str(cfg.device)
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if not re.fullmatch(r"cpu|cuda(:\d+)?", name):
+        raise InputError("device", f"must be auto, cpu, cuda or cuda:<n>, got {name!r}")
+    dev = torch.device(name)
+    if dev.type == "cuda" and not (torch.cuda.is_available() and (dev.index or 0) < torch.cuda.device_count()):
+        raise InputError("device", f"{name} asked for, but torch sees {torch.cuda.device_count()} CUDA devices "
+                                   f"(device=auto uses one where there is one)")
+    return dev
 
 
 def compose(config_name: str, overrides: list[str] | None = None) -> DictConfig:

@@ -325,7 +325,7 @@ class Similarity:
 
     @classmethod
     def of(cls, sim: dc.Sim3) -> "Similarity":
-        return cls(float(sim.scale), sim.R.detach().numpy(), sim.trans.detach().numpy())
+        return cls(float(sim.scale), sim.R.detach().cpu().numpy(), sim.trans.detach().cpu().numpy())
 
     def sim3(self) -> dc.Sim3:
         return dc.Sim3.from_matrix(self.scale, torch.tensor(self.R), torch.tensor(self.t))
@@ -455,7 +455,7 @@ def _read_fit(path: Path) -> Fit:
 
 def _write_fit(path: Path, code: torch.Tensor, sim: Similarity, extra: dict) -> None:
     Path(path).parent.mkdir(parents=True, exist_ok=True)
-    write_json(path, {"code": code.detach().tolist(), "sim3": sim.to_dict(), **extra})
+    write_json(path, {"code": code.detach().cpu().tolist(), "sim3": sim.to_dict(), **extra})
 
 
 def read_given_start(path: Path) -> tuple[Similarity, torch.Tensor | None]:

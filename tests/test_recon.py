@@ -155,6 +155,31 @@ def test_bad_input_gets_one_line_and_exit_code_2(scene, tmp_path):
     _expect_error([src, "prior_dir=no-such-prior", f"workdir={tmp_path / 'w8'}"], "unknown prior")
 
 
+def test_device_setting_is_checked(scene, tmp_path):
+    src, prior = scene
+    _expect_error([src, f"prior_dir={prior}", f"workdir={tmp_path / 'a'}", "device=tpu"],
+                  "device: must be auto, cpu, cuda or cuda:<n>, got 'tpu'")
+    n = torch.cuda.device_count()
+    _expect_error([src, f"prior_dir={prior}", f"workdir={tmp_path / 'b'}", f"device=cuda:{n}"],
+                  f"device: cuda:{n} asked for, but torch sees {n} CUDA devices")
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_cuda_run_matches_the_cpu_run(scene, tmp_path):
+    """Every stage on the GPU: the same reconstruction as on the CPU, up to float rounding
+    (the march and Adam's sums differ in the last bits, so a few steps drift a little)."""
+    src, prior = scene
+    reps = {}
+    for dev in ("cpu", "cuda"):
+        r = _cli(src, f"prior_dir={prior}", f"workdir={tmp_path / dev}", f"device={dev}", *FAST)
+        assert r.returncode == 0, r.stderr[-2000:]
+        reps[dev] = json.loads((tmp_path / dev / "report.json").read_text())
+    a, b = reps["cpu"]["chamfer_x1000"], reps["cuda"]["chamfer_x1000"]
+    assert abs(a - b) <= 0.1 * a + 0.05, (a, b)
+    ia, ib = (json.loads((tmp_path / d / "optim" / "result.json").read_text())["mean_iou_all_views"] for d in reps)
+    assert abs(ia - ib) < 0.02
+
+
 def test_colmap_registering_too_few_frames_is_a_clear_error(tmp_path):
     flat = tmp_path / "flat"
     (flat / "images").mkdir(parents=True)

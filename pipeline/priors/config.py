@@ -119,6 +119,7 @@ class TrainApp:
     out: str = MISSING
     cache: str = "~/.cache/dist-recon/sdf_samples"  # sample files, shared by runs with the same settings
     resume: bool = True
+    device: str = "auto"  # auto (CUDA when torch sees one), cpu, cuda, cuda:<n>
 
 
 ConfigStore.instance().store(name="train_schema", node=TrainApp)

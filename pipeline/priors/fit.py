@@ -13,10 +13,10 @@ import dist_core as dc
 from .config import EvalConfig
 
 
-def use_bf16(mode: str) -> bool:
+def use_bf16(mode: str, device: torch.device | str = "cpu") -> bool:
     mode = str(mode).lower()
     if mode in ("auto",):
-        return dc.bf16_supported("cpu")
+        return dc.bf16_supported(device)
     if mode in ("on", "true"):
         return True
     if mode in ("off", "false"):
@@ -38,17 +38,19 @@ def clamped_l1(pred: torch.Tensor, target: torch.Tensor, clamp: float) -> torch.
 def reconstruct(dec: dc.Decoder, pos: np.ndarray, neg: np.ndarray, cfg: EvalConfig,
                 clamp: float = 0.1, seed: int = 0) -> tuple[torch.Tensor, list[float]]:
     """DeepSDF's code fit to SDF samples (pos [P, 4], neg [N, 4] rows x, y, z, sdf):
-    (code [L], loss of every iteration). The decoder stays fixed, in eval mode."""
+    (code [L], loss of every iteration). The decoder stays fixed, in eval mode; the fit runs
+    on the decoder's device (the random draws on the CPU: the same on every device)."""
     gen = torch.Generator().manual_seed(seed)
+    dev = next(dec.parameters()).device
     dec.eval()
     for prm in dec.parameters():
         prm.requires_grad_(False)
-    pos_t, neg_t = torch.from_numpy(pos), torch.from_numpy(neg)
-    code = (torch.randn(dec.code_size, generator=gen) * cfg.code_init_std).requires_grad_(True)
+    pos_t, neg_t = torch.from_numpy(pos).to(dev), torch.from_numpy(neg).to(dev)
+    code = (torch.randn(dec.code_size, generator=gen) * cfg.code_init_std).to(dev).requires_grad_(True)
     opt = torch.optim.Adam([code], lr=cfg.lr)
     field = dec.bind(code)
     half = cfg.samples_per_iter // 2
-    bf16 = use_bf16(cfg.bf16)
+    bf16 = use_bf16(cfg.bf16, dev)
     losses = []
     for it in range(cfg.iters):
         if it == cfg.iters // 2:
@@ -56,9 +58,9 @@ def reconstruct(dec: dc.Decoder, pos: np.ndarray, neg: np.ndarray, cfg: EvalConf
         # A set smaller than its half of the batch is taken whole: the exact mean that draws
         # with replacement only estimate (sparse depth: 20 points give 60 samples). Each half
         # weighs the same, as in DeepSDF's equal halves.
-        parts = [t if len(t) <= half else t[torch.randint(len(t), (half,), generator=gen)] for t in (pos_t, neg_t) if len(t)]
+        parts = [t if len(t) <= half else t[torch.randint(len(t), (half,), generator=gen).to(dev)] for t in (pos_t, neg_t) if len(t)]
         rows = torch.cat(parts)
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16 and it < cfg.iters - cfg.fp32_iters):
+        with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=bf16 and it < cfg.iters - cfg.fp32_iters):
             pred = field(rows[:, :3]).float()
         split = list(torch.split(torch.stack([pred, rows[:, 3]]), [len(t) for t in parts], 1))
         loss = sum(clamped_l1(pp, tt, clamp) for pp, tt in split) / len(split) + cfg.code_reg * code.pow(2).mean()

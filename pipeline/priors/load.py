@@ -28,11 +28,12 @@ def prior_path(name: str) -> Path:
     raise InputError(name, f"unknown prior (not a folder with specs.json, nor one of: {known})")
 
 
-def load_prior(ref: str) -> dc.Decoder:
-    """The fixed prior ``ref`` (a name or a folder): only codes and poses are fitted to it."""
+def load_prior(ref: str, device: torch.device | str = "cpu") -> dc.Decoder:
+    """The fixed prior ``ref`` (a name or a folder) on ``device``: only codes and poses are
+    fitted to it."""
     path = prior_path(ref)
     try:
-        dec = dc.Decoder.load(path)
+        dec = dc.Decoder.load(path, map_location=torch.device(device))
     except Exception as e:  # torch and json raise many kinds for a damaged or foreign checkpoint
         first = (str(e).splitlines() or [type(e).__name__])[0][:160]
         raise InputError(path, f"not a readable prior in DeepSDF's layout ({type(e).__name__}: {first})") from None
@@ -44,8 +45,9 @@ def load_prior(ref: str) -> dc.Decoder:
 
 def decoder_mesh(dec: dc.Decoder, code: torch.Tensor, resolution: int) -> tuple[np.ndarray, np.ndarray]:
     """Marching cubes of the decoder at ``code`` [L] over [-1, 1]^3 (bf16 where fast)."""
-    dtype = torch.bfloat16 if dc.bf16_supported("cpu") else torch.float32
-    field = dec.bind(code.detach()).for_marching(dtype)
+    device = next(dec.parameters()).device
+    dtype = torch.bfloat16 if dc.bf16_supported(device) else torch.float32
+    field = dec.bind(code.detach().to(device)).for_marching(dtype)
     # A trained decoder is only roughly 1-Lipschitz near its surface (a looser bound keeps thin
     # parts) and no distance at all beyond its training clamp (every shipped prior's
     # ClampingDistance is DeepSDF's 0.1): without the cap the chair prior's sparse mesh lost

@@ -131,6 +131,9 @@ def train(cfg: DictConfig | TrainApp, progress: Progress | None = None) -> Train
     if t.threads:
         torch.set_num_threads(int(t.threads))
     progress = progress or (lambda *a, **k: None)
+    from ..config import torch_device  # pipeline.config imports this package's schema
+
+    dev = torch_device(app)
 
     split = resolve_sources(p.source)
     names = [s.name for s in split.train]
@@ -148,6 +151,10 @@ def train(cfg: DictConfig | TrainApp, progress: Progress | None = None) -> Train
     L = spec.code_size
     emb = torch.nn.Embedding(len(names), L, max_norm=t.code_max_norm)
     torch.nn.init.normal_(emb.weight, 0.0, t.code_init_std / L ** 0.5)
+    # Initialised on the CPU (the same start on every device), trained on ``dev``; the
+    # samples stay in CPU memory and each batch moves over.
+    dec.to(dev)
+    emb.to(dev)
     opt = torch.optim.Adam([{"params": dec.parameters(), "lr": t.lr_decoder},
                             {"params": emb.parameters(), "lr": t.lr_codes}])
 
@@ -162,7 +169,7 @@ def train(cfg: DictConfig | TrainApp, progress: Progress | None = None) -> Train
             raise ValueError(f"{out} holds another architecture; use another out or resume=false")
         dec.load_state_dict(prev.state_dict())
         emb.weight.data.copy_(prev.codes)
-        state = torch.load(out / "OptimizerParameters" / "latest.pth", weights_only=True)
+        state = torch.load(out / "OptimizerParameters" / "latest.pth", map_location=dev, weights_only=True)
         opt.load_state_dict(state["optimizer_state_dict"])
         start, seconds = int(state["epoch"]), float(state["train_seconds"])
     else:
@@ -176,7 +183,7 @@ def train(cfg: DictConfig | TrainApp, progress: Progress | None = None) -> Train
         "validation": [s.name for s in split.validation], "test": [s.name for s in split.test]}, indent=2))
     (out / "config.yaml").write_text(OmegaConf.to_yaml(OmegaConf.structured(app)))
 
-    bf16 = use_bf16(t.bf16)
+    bf16 = use_bf16(t.bf16, dev)
     old_rows = (out / "log.csv").read_text().splitlines()[1:] if start else []
     losses: list[float] = []
     epoch = start
@@ -201,8 +208,9 @@ def train(cfg: DictConfig | TrainApp, progress: Progress | None = None) -> Train
             tot = np.zeros(3)
             for scenes in draws[torch.randperm(len(draws), generator=gen)].split(t.scenes_per_batch):
                 rows, idx = _batch(pos, neg, scenes, t.samples_per_scene, gen)
+                rows, idx = rows.to(dev), idx.to(dev)
                 z = emb(idx)  # [B * S, L]
-                with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+                with torch.autocast(dev.type, dtype=torch.bfloat16, enabled=bf16):
                     pred = dec(torch.cat([z, rows[:, :3]], 1))[:, 0]
                 sdf_loss = clamped_l1(pred.float(), rows[:, 3], t.clamp)
                 reg = reg_w * z.norm(dim=1).mean()
@@ -219,10 +227,10 @@ def train(cfg: DictConfig | TrainApp, progress: Progress | None = None) -> Train
                           f"{dt:.3f}", f"{seconds:.1f}"])
             logf.flush()
             if epoch % t.checkpoint_every == 0 or epoch == t.epochs:
-                _save(out, dec, emb.weight.detach(), opt, epoch, seconds, t.keep_snapshots)
+                _save(out, dec, emb.weight.detach().cpu(), opt, epoch, seconds, t.keep_snapshots)
             progress("train", epoch, t.epochs, f"loss {tot[0]:.5f}")
     if epoch > start and not (out / "ModelParameters" / f"{epoch}.pth").exists():
-        _save(out, dec, emb.weight.detach(), opt, epoch, seconds, t.keep_snapshots)
+        _save(out, dec, emb.weight.detach().cpu(), opt, epoch, seconds, t.keep_snapshots)
     return TrainResult(out, epoch, start + 1, losses, seconds)
 
 
@@ -230,12 +238,13 @@ def train(cfg: DictConfig | TrainApp, progress: Progress | None = None) -> Train
 
 def _run(cfg: DictConfig) -> None:
     from ..console import Bars, error, say
+    from ..errors import InputError
     from .shapes.meshes import MeshError
 
     try:
         with Bars(transient=False) as bars:
             res = train(cfg, bars.update)
-    except MeshError as e:
+    except (MeshError, InputError) as e:
         error("dist-train", str(e))
         sys.exit(2)
     say(f"{res.out}: epoch {res.epoch} (ran {res.start_epoch}..{res.epoch}), {res.train_seconds / 60:.1f} min trained")

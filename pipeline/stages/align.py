@@ -22,6 +22,7 @@ import torch
 
 import dist_core as dc
 
+from ..config import torch_device
 from ..errors import InputError
 from ..formats import CAMERAS, Similarity, read_given_start, stage_cameras, write_init
 from ..priors.load import load_prior
@@ -144,20 +145,21 @@ def _align(cfg, workdir: Path) -> dict:
     up = up_direction(cams)
     R_up = dc.rotation_y_to(up)
 
-    prior = load_prior(cfg.prior_ref)
+    dev = torch_device(cfg)
+    prior = load_prior(cfg.prior_ref, dev)
     code = torch.zeros(prior.spec.code_size)
-    field = prior.bind(code)
+    field = prior.bind(code.to(dev))
     sel = spread(cams.B, cfg.align.views)
-    small = cams.to(dtype=torch.float32)[torch.tensor(sel)]
+    small = cams.to(dev, torch.float32)[torch.tensor(sel, device=dev)]
     small = small.scaled(cfg.align.image_side / max(small.size))
-    m = masks_at(masks[sel], small.size)
+    m = masks_at(masks[sel], small.size).to(dev)
     rcfg = cfg.align.tracer.build()
     hyps = []
 
     def score(theta: float) -> dict:
         R = R_up @ dc.so3_exp(torch.tensor([0.0, theta, 0.0], dtype=torch.float64)).numpy()
         centre, scale = _normalisation(hull, voxel, R)
-        sim = dc.Sim3.from_matrix(scale, torch.tensor(R), torch.tensor(centre))
+        sim = dc.Sim3.from_matrix(scale, torch.tensor(R), torch.tensor(centre)).to(dev)
         wf = dc.SimilarityField(field, sim)
         hyps.append({"heading_deg": round(math.degrees(theta) % 360, 2), "heading_rad": theta, "R": R.tolist(),
                      "t": centre.tolist(), "scale": scale, "iou": dc.iou(silhouettes(wf, small, wf.bounded(rcfg)), m)})

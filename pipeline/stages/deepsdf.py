@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ..config import torch_device
 from ..errors import InputError
 from ..formats import CAMERAS, REFINED_CAMERAS, read_cameras, read_init, write_fit_log, write_result
 from ..priors.config import EvalConfig
@@ -64,7 +65,7 @@ def fit(cfg, workdir: Path, progress=None) -> dict:
     pos, neg, n = depth_samples(posed.camera(torch.float64), depth, init.sim, cfg.deepsdf.eta)
     if n == 0:
         raise InputError(workdir / "observe" / "depth.npy", "no depth point lies in any frame")
-    prior = load_prior(cfg.prior_ref)
+    prior = load_prior(cfg.prior_ref, torch_device(cfg))
     d = cfg.deepsdf
     ecfg = EvalConfig(iters=d.iters, lr=d.lr, samples_per_iter=d.samples_per_iter, code_init_std=d.code_init_std,
                       code_reg=d.code_reg, bf16=d.bf16)

@@ -17,6 +17,7 @@ import torch
 
 import dist_core as dc
 
+from ..config import torch_device
 from ..formats import read_frame, read_frame_index, read_mesh, read_result, stage_cameras, write_mesh
 from ..priors.load import decoder_mesh, load_prior
 from .contract import StageResult, cached, done_key, settings_hash
@@ -66,13 +67,14 @@ def vertex_colours(world: np.ndarray, faces: np.ndarray, cams: dc.Camera, names:
 
 def _export(cfg, workdir: Path) -> dict:
     fit = read_result(workdir)
-    dec, sim = load_prior(cfg.prior_ref), fit.sim.sim3()
+    dev = torch_device(cfg)
+    dec, sim = load_prior(cfg.prior_ref, dev), fit.sim.sim3().to(dev)
     if fit.doc.get("mesh"):  # method=lin's free vertices: the fitted mesh itself
         verts, faces = read_mesh(workdir / fit.doc["mesh"])
     else:
         verts, faces = decoder_mesh(dec, fit.code, cfg.export.resolution)  # as the prior's own report meshes
     with torch.no_grad():
-        world = sim.apply(torch.tensor(verts, dtype=torch.float32)).numpy()
+        world = sim.apply(torch.tensor(verts, dtype=torch.float32, device=dev)).cpu().numpy()
     cams, names = stage_cameras(workdir, refined=True, dtype=torch.float32)
     colours = None
     if read_frame_index(workdir).colour and cfg.export.colour_views and len(faces):
@@ -81,7 +83,7 @@ def _export(cfg, workdir: Path) -> dict:
     write_mesh(workdir / "mesh.ply", world, faces, colours)
     masks, _ = observations(workdir)
     sel = spread(cams.B, cfg.export.overlays)
-    wf = dc.SimilarityField(dec.bind(fit.code), sim)
+    wf = dc.SimilarityField(dec.bind(fit.code.to(dev)), sim)
     rcfg = wf.bounded(cfg.export.tracer.build())
     (workdir / "overlays").mkdir(exist_ok=True)
     caster = Raycaster(world, faces) if fit.doc.get("mesh") and len(faces) else None
@@ -89,7 +91,7 @@ def _export(cfg, workdir: Path) -> dict:
         if fit.doc.get("mesh"):
             hit = (caster.pixels(cams[[int(i)]])[0] >= 0 if caster else np.zeros(cams.size, bool)).reshape(cams.size)
         else:
-            hit = silhouettes(wf, cams[[int(i)]], rcfg)[0].numpy()
+            hit = silhouettes(wf, cams[[int(i)]].to(dev), rcfg)[0].cpu().numpy()
         cv2.imwrite(str(workdir / "overlays" / f"{names[i]}.png"),
                     overlay(backdrop(workdir, names[i]), hit, None if masks is None else masks[i]))
     return {"vertices": int(len(verts)), "faces": int(len(faces)), "overlays": int(len(sel)),

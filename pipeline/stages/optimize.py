@@ -41,6 +41,7 @@ import torch
 import dist_core as dc
 from dist_core import losses
 
+from ..config import torch_device
 from ..errors import InputError
 from ..formats import (CAMERAS, REFINED_CAMERAS, Fit, Similarity, read_cameras, read_frame, read_frame_index, read_init,
                        write_cameras, write_fit_log, write_result)
@@ -77,8 +78,9 @@ class Problem:
 
     def __init__(self, cfg, workdir: Path):
         self.cfg = cfg
+        self.dev = dev = torch_device(cfg)
         posed = read_cameras(workdir / CAMERAS)
-        cams, self.names, self.poses_source = posed.camera(torch.float32), posed.names, posed.source
+        cams, self.names, self.poses_source = posed.camera(torch.float32).to(dev), posed.names, posed.source
         self.posed_K = torch.tensor(posed.Ks, dtype=torch.float64)  # exact, for the refined cameras' file
         masks, depth = observations(workdir)
         if cfg.optim.w_sil <= 0:  # the masks placed the object (align) but the fit does not see them
@@ -86,12 +88,12 @@ class Problem:
         factor = cfg.optim.image_side / max(cams.size)
         self.full_cams, self.cams = cams, cams.scaled(factor)
         size = self.cams.size
-        self.masks = None if masks is None else masks_at(masks, size)
-        self.full_masks = None if masks is None else torch.tensor(masks > 0.5)
+        self.masks = None if masks is None else masks_at(masks, size).to(dev)
+        self.full_masks = None if masks is None else torch.tensor(masks > 0.5, device=dev)
         self.use_depth = depth is not None and self.poses_source != "colmap" and cfg.optim.w_depth > 0
         self.depth = self.full_depth = None
         if self.use_depth:
-            self.full_depth = torch.tensor(depth)
+            self.full_depth = torch.tensor(depth, device=dev)
             # Nearest sampling keeps sparse depth sparse; missing pixels stay 0.
             self.depth = torch.nn.functional.interpolate(self.full_depth[:, None], size=size, mode="nearest")[:, 0]
         self.band = outline_band(masks) if masks is not None else None
@@ -103,25 +105,25 @@ class Problem:
                 raise InputError("optim.w_photo", "the photometric term needs colour frames; this input has depth "
                                                   "or masks alone")
             self._photometric(workdir)
-        self.prior = load_prior(cfg.prior_ref)
+        self.prior = load_prior(cfg.prior_ref, dev)
         self.rcfg = cfg.optim.tracer.build()
 
     def _photometric(self, workdir: Path) -> None:
         """Colours at full and optimisation size, and each view's partner: the nearest other
         camera centre (most overlap, fewest occlusions)."""
         imgs = np.stack([read_frame(workdir, n, rgb=True) for n in self.names])
-        self.full_rgb = torch.tensor(imgs.astype(np.float32) / 255)
+        self.full_rgb = torch.tensor(imgs.astype(np.float32) / 255, device=self.dev)
         h, w = self.cams.size
         self.small_rgb = torch.nn.functional.interpolate(self.full_rgb.permute(0, 3, 1, 2), size=(h, w),
                                                          mode="area").permute(0, 2, 3, 1)
         C = self.full_cams.centers.double()
-        dist = torch.cdist(C, C) + torch.eye(len(C), dtype=C.dtype) * 1e9
+        dist = torch.cdist(C, C) + torch.eye(len(C), dtype=C.dtype, device=C.device) * 1e9
         self.partner = dist.argmin(1)
 
     def sample(self, rng: np.random.Generator) -> tuple[torch.Tensor, torch.Tensor | None]:
         """The step's views [V] and pixel indices [V, N] (None: whole downsampled images)."""
         o = self.cfg.optim
-        views = torch.tensor(rng.choice(self.cams.B, min(o.views_per_step, self.cams.B), replace=False))
+        views = torch.tensor(rng.choice(self.cams.B, min(o.views_per_step, self.cams.B), replace=False), device=self.dev)
         if not o.rays_per_view:
             return views, None
         H, W = self.full_cams.size
@@ -135,7 +137,7 @@ class Problem:
             deep = dp if len(dp) <= n_depth else dp[rng.integers(0, len(dp), n_depth)]
             uni = rng.integers(0, H * W, o.rays_per_view - n_band - len(deep))
             pix.append(np.concatenate([uni, band[rng.integers(0, len(band), n_band)], deep]))
-        return views, torch.tensor(np.stack(pix))
+        return views, torch.tensor(np.stack(pix), device=self.dev)
 
     def field(self, code, sim):
         return dc.SimilarityField(self.prior.bind(code), sim)
@@ -166,7 +168,7 @@ class Problem:
             mask, depth = take(self.full_masks), take(self.full_depth)
             out = self.render(wf, self.views(self.full_cams, views, delta), uv=uv, normals=False,
                               background=None if mask is None else ~mask)
-            rgb = self.full_rgb[views].flatten(1, 2)[torch.arange(len(views))[:, None], pix] if self.use_photo else None
+            rgb = self.full_rgb[views].flatten(1, 2)[torch.arange(len(views), device=pix.device)[:, None], pix] if self.use_photo else None
         terms = {"code": self.cfg.optim.w_code * losses.code_regularizer(code)}
         if mask is not None:
             # In canonical units (world SDF values are s times canonical ones), so the margin's
@@ -198,7 +200,7 @@ class Problem:
 def _params(start: Similarity, code0: torch.Tensor, cfg=None):
     """The optimised tensors: the code [L] and the similarity's parameters, from a start;
     those ``optim.freeze_code`` / ``freeze_sim`` keep take no gradient."""
-    sim = start.sim3()
+    sim = start.sim3().to(code0.device)
     o = None if cfg is None else cfg.optim
     code = code0.clone().requires_grad_(not (o and o.freeze_code))
     for p in sim.parameters():
@@ -227,10 +229,10 @@ def _optimizer(cfg, code, sim, delta=None):
     return torch.optim.Adam(groups)
 
 
-def _camera_delta(cfg, n_views: int):
+def _camera_delta(cfg, n_views: int, device):
     """Per-camera pose updates [B, 6] = (rotation, translation), zero at the start; None when
     the cameras stay fixed."""
-    return torch.zeros(n_views, 6, requires_grad=True) if cfg.optim.refine_cameras else None
+    return torch.zeros(n_views, 6, requires_grad=True, device=device) if cfg.optim.refine_cameras else None
 
 
 def _set_lr(cfg, opt, it: int) -> None:
@@ -266,12 +268,12 @@ def view_overlaps(prob: "Problem", code, sim, delta, views, chunk: int = 8) -> t
     inter, union = [], []
     with torch.no_grad():
         wf = prob.field(code, sim)
-        for c in torch.as_tensor(views).split(chunk):
+        for c in torch.as_tensor(views, device=prob.dev).split(chunk):
             hit = prob.render(wf, prob.views(prob.cams, c, delta), silhouette=False, normals=False).hit.flatten(1)
             m = prob.masks[c].flatten(1)
             inter.append((hit & m).sum(1))
             union.append((hit | m).sum(1))
-    return torch.cat(inter).double().numpy(), torch.cat(union).double().numpy()
+    return torch.cat(inter).double().cpu().numpy(), torch.cat(union).double().cpu().numpy()
 
 
 def _val_views(prob: "Problem") -> np.ndarray:
@@ -304,7 +306,7 @@ def _save(workdir: Path, state: dict) -> None:
     tmp.replace(path)
 
 
-def _load_checkpoint(workdir: Path, key: str) -> tuple[dict | None, list[str]]:
+def _load_checkpoint(workdir: Path, key: str, device) -> tuple[dict | None, list[str]]:
     """The newest readable checkpoint of this run's settings, or None (start over), and what
     the user should hear about damaged ones."""
     notes = []
@@ -313,7 +315,7 @@ def _load_checkpoint(workdir: Path, key: str) -> tuple[dict | None, list[str]]:
         if not path.exists():
             continue
         try:
-            ckpt = torch.load(path, weights_only=False)
+            ckpt = torch.load(path, map_location=device, weights_only=False)
         except Exception as e:  # torch raises many kinds for a truncated or foreign file
             notes.append(f"optimize: {path} is damaged ({type(e).__name__}); not resumed from it")
             continue
@@ -332,9 +334,9 @@ def _preview(prob: Problem, code, sim, workdir: Path, out: Path, view: int = 0) 
         o = prob.render(wf, prob.cams[[view]])
     H, W = prob.cams.size
     img = cv2.resize(backdrop(workdir, prob.names[view]), (W, H), interpolation=cv2.INTER_AREA)
-    hit = o.hit[0].numpy()
-    over = overlay(img, hit, None if prob.masks is None else prob.masks[view].numpy())
-    nrm = ((o.normal[0].numpy() * 0.5 + 0.5) * 255 * hit[..., None]).astype(np.uint8)[..., ::-1]
+    hit = o.hit[0].cpu().numpy()
+    over = overlay(img, hit, None if prob.masks is None else prob.masks[view].cpu().numpy())
+    nrm = ((o.normal[0].cpu().numpy() * 0.5 + 0.5) * 255 * hit[..., None]).astype(np.uint8)[..., ::-1]
     cv2.imwrite(str(out), np.concatenate([over, nrm], 1))
 
 
@@ -343,7 +345,7 @@ def start_candidates(codes: torch.Tensor, k: int, seed: int) -> list[int]:
     seeded): each cluster's code nearest its centre, in the order of the clusters."""
     from scipy.cluster.vq import kmeans2
 
-    X = codes.double().numpy()
+    X = codes.double().cpu().numpy()
     if k >= len(X):
         return list(range(len(X)))
     centres, _ = kmeans2(X, k, seed=seed, minit="++")
@@ -356,7 +358,7 @@ def _start_code(cfg, prob: Problem, init: Fit) -> tuple[torch.Tensor, dict | Non
     has the best silhouette IoU over the validation views at the aligned similarity. Where a
     fit ends depends on where it starts (docs/reconstruction.md: of three chairs two end
     better from the chosen training code, one worse)."""
-    mean = init.code
+    mean = init.code.to(prob.dev)
     k, codes = cfg.optim.start_candidates, prob.prior.codes
     if not k or codes is None or prob.masks is None or cfg.optim.freeze_code:
         return mean, None
@@ -373,7 +375,7 @@ def _restarts(cfg, prob: Problem, init: Fit, rng: np.random.Generator, code0: to
     L = prob.prior.spec.code_size
     starts = [code0]
     if not cfg.optim.freeze_code:
-        starts += [torch.tensor(rng.normal(0, cfg.optim.restart_sigma, L), dtype=torch.float32)
+        starts += [torch.tensor(rng.normal(0, cfg.optim.restart_sigma, L), dtype=torch.float32, device=prob.dev)
                    for _ in range(cfg.optim.restarts)]
     if len(starts) == 1:
         return starts[0], []
@@ -398,19 +400,19 @@ def _optimize(cfg, workdir: Path, key: str, progress) -> dict:
     if cfg.optim.freeze_code and not init.doc.get("given_code"):
         raise InputError(workdir / "init.json", "optim.freeze_code keeps a given code: align.source=given with an "
                                                 "align.init_file holding 'sim3' and 'code'")
-    ckpt, notes = _load_checkpoint(workdir, key)
+    ckpt, notes = _load_checkpoint(workdir, key, prob.dev)
     t0 = time.perf_counter()
     if ckpt is None:
         rng = np.random.default_rng(cfg.seed)
         start_code, start = _start_code(cfg, prob, init)
         code0, restart_scores = _restarts(cfg, prob, init, rng, start_code)
         code, sim = _params(init.sim, code0, cfg)
-        delta = _camera_delta(cfg, prob.cams.B)
+        delta = _camera_delta(cfg, prob.cams.B, prob.dev)
         opt = _optimizer(cfg, code, sim, delta)
         start_it, rows, elapsed, best = 0, [], 0.0, _snapshot(prob, code, sim, delta, 0)
     else:
         code, sim = _params(init.sim, ckpt["state"]["code"], cfg)
-        delta = _camera_delta(cfg, prob.cams.B)
+        delta = _camera_delta(cfg, prob.cams.B, prob.dev)
         _restore(ckpt["state"], code, sim, delta)
         opt = _optimizer(cfg, code, sim, delta)
         opt.load_state_dict(ckpt["opt"])
@@ -465,8 +467,8 @@ def _optimize(cfg, workdir: Path, key: str, progress) -> dict:
         result["camera_updates"] = {"names": prob.names, "delta": delta.detach().tolist(),
                                     "max_rotation_deg": float(delta[:, :3].norm(dim=1).max().rad2deg()),
                                     "max_translation": float(delta[:, 3:].norm(dim=1).max())}
-        moved = prob.full_cams.updated(delta.detach())
-        write_cameras(workdir / REFINED_CAMERAS, dc.Camera(prob.posed_K, moved.R.double(), moved.t.double(), moved.size),
+        moved = prob.full_cams.updated(delta.detach()).to("cpu", torch.float64)
+        write_cameras(workdir / REFINED_CAMERAS, dc.Camera(prob.posed_K, moved.R, moved.t, moved.size),
                       prob.names, source=f"{prob.poses_source}+refined")
     else:
         (workdir / REFINED_CAMERAS).unlink(missing_ok=True)  # from an earlier run with refine_cameras
