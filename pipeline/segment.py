@@ -1,0 +1,254 @@
+"""Object masks from posed frames alone: what the cameras orbit, found by plane-sweep stereo.
+
+No model weights: the cameras and the frames are the evidence. The cameras look at the object,
+so the point nearest their optical axes is its centre; COLMAP's sparse points (when there are
+any) give its radius and the ground it stands on. Then, per view:
+
+1. **Plane sweep.** Each neighbour view is warped onto this one through fronto-parallel planes
+   at many depths (homographies, OpenCV) and compared by normalised cross-correlation in
+   small windows; a pixel's best match inside the object's region (the ball around the centre,
+   above the ground) is its object score, its best match anywhere else (nearer, farther, the
+   ground, infinity) its background score. The two best neighbours count, so that a pixel
+   occluded in one neighbour still matches in another.
+2. **GrabCut** (OpenCV) from those scores: confident object / background pixels as hard
+   labels, the rest as probable ones, everything whose ray misses the ball as background;
+   specks apart from the main part dropped. (A visual hull of these masks, projected back as
+   a second GrabCut's prior, lowered the mean IoU: 0.857 -> 0.845 on a pmo_ground chair,
+   0.935 -> 0.922 on a handheld one: the carve loses thin parts that most views hold.)
+
+Frames: the frames' own pixel convention (centres at +0.5, K = fx, fy, cx, cy).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+
+@dataclass
+class SegmentConfig:
+    neighbours: int = 4  # views warped onto each view
+    best_of: int = 2  # of their scores, the mean of the best this many (occlusions)
+    object_planes: int = 40  # depth hypotheses through the object's ball
+    other_planes: int = 24  # nearer and farther ones, and infinity
+    window: int = 7  # NCC window (pixels)
+    min_texture: float = 4.0  # grey-level std below which a window decides nothing
+    confident: float = 0.15  # score margin for a hard label
+    grabcut_iters: int = 5
+
+
+def look_at_point(R: np.ndarray, C: np.ndarray) -> np.ndarray:
+    """The point [3] nearest every camera's optical axis (R [N, 3, 3] world-to-camera, C [N, 3])."""
+    A, b = np.zeros((3, 3)), np.zeros(3)
+    for d, o in zip(R[:, 2, :], C):
+        P = np.eye(3) - np.outer(d, d)
+        A += P
+        b += P @ o
+    return np.linalg.solve(A, b)
+
+
+def ground_plane(points: np.ndarray, up: np.ndarray, centre: np.ndarray, scale: float,
+                 rng: np.random.Generator) -> tuple[np.ndarray, float] | None:
+    """The dominant plane of the sparse points, (unit normal n pointing up, offset d: n.x = d)
+    when it is roughly horizontal (within 30 degrees of ``up``), below the centre and holds
+    a fifth of the points; else None. RANSAC, inliers within 1% of ``scale``."""
+    if len(points) < 50:
+        return None
+    tol, best, best_n = 0.01 * scale, None, 0
+    for _ in range(300):
+        p = points[rng.choice(len(points), 3, replace=False)]
+        n = np.cross(p[1] - p[0], p[2] - p[0])
+        if np.linalg.norm(n) < 1e-12:
+            continue
+        n /= np.linalg.norm(n)
+        if n @ up < 0:
+            n = -n
+        if n @ up < np.cos(np.radians(30)):
+            continue
+        inl = np.abs(points @ n - n @ p[0]) < tol
+        if inl.sum() > best_n:
+            best, best_n = (n, inl), int(inl.sum())
+    if best is None or best_n < 0.2 * len(points):
+        return None
+    n, inl = best
+    # Least squares on the inliers, keeping the orientation.
+    q = points[inl]
+    w, v = np.linalg.eigh(np.cov((q - q.mean(0)).T))
+    n2 = v[:, 0] * np.sign(v[:, 0] @ n)
+    d = float(n2 @ q.mean(0))
+    if n2 @ centre <= d:
+        return None
+    return n2, d
+
+
+def object_ball(points: np.ndarray | None, plane, centre: np.ndarray, dist: float) -> float:
+    """The object's radius around ``centre``: the 95th percentile distance of the sparse
+    points off the ground within half the camera distance, padded by 15%; 0.4 camera
+    distances without points."""
+    if points is None or len(points) < 20:
+        return 0.4 * dist
+    p = points
+    if plane is not None:
+        n, d = plane
+        p = p[p @ n - d > 0.01 * dist]
+    r = np.linalg.norm(p - centre, axis=1)
+    r = r[r < 0.5 * dist]
+    if len(r) < 10:
+        return 0.4 * dist
+    return float(np.clip(1.15 * np.percentile(r, 95), 0.1 * dist, 0.5 * dist))
+
+
+def _cv_K(K) -> np.ndarray:
+    fx, fy, cx, cy = (float(v) for v in K)
+    return np.array([[fx, 0, cx - 0.5], [0, fy, cy - 0.5], [0, 0, 1.0]])
+
+
+def _ncc_parts(img: np.ndarray, w: int):
+    mu = cv2.blur(img, (w, w))
+    var = cv2.blur(img * img, (w, w)) - mu * mu
+    return mu, np.maximum(var, 0)
+
+
+def _ncc(a: np.ndarray, a_mu, a_var, b: np.ndarray, valid: np.ndarray, w: int, min_var: float) -> np.ndarray:
+    b_mu, b_var = _ncc_parts(b, w)
+    cov = cv2.blur(a * b, (w, w)) - a_mu * b_mu
+    ok = (a_var > min_var) & (b_var > min_var) & valid
+    return np.where(ok, cov / np.sqrt(a_var * b_var + 1e-6), -1.0)
+
+
+def sweep_scores(i: int, grey: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray, nbrs: list[int],
+                 centre: np.ndarray, radius: float, plane, cfg: SegmentConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(object score, background score) [H, W] of view ``i``: the best NCC over depth planes
+    whose point lies in the object's region, and over the others."""
+    N, H, W = grey.shape
+    Ki = _cv_K(K[i])
+    Ki_inv = np.linalg.inv(Ki)
+    C = -R[i].T @ t[i]
+    zc = float((R[i] @ centre + t[i])[2])
+    near = max(zc - radius, 0.05 * zc)
+    far = zc + radius
+    inv = lambda a, b, n: 1.0 / np.linspace(1.0 / a, 1.0 / b, n)  # noqa: E731  (even in disparity)
+    z_obj = inv(near, far, cfg.object_planes)
+    n_near = cfg.other_planes // 4
+    z_other = np.concatenate([inv(0.3 * near, near, n_near + 1)[:-1],
+                              inv(far, 20 * far, cfg.other_planes - n_near)[1:], [np.inf]])
+    # Each pixel's ray in the world, to place a hypothesis' point.
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64)
+    pix = np.stack([u, v, np.ones_like(u)], -1) @ Ki_inv.T  # camera ray at z = 1
+    ray_w = pix @ R[i]  # world direction of z-depth 1 (R^T x, as rows)
+    a = grey[i]
+    w = cfg.window
+    a_mu, a_var = _ncc_parts(a, w)
+    min_var = cfg.min_texture ** 2
+    obj = np.full((H, W), -1.0, np.float32)
+    bg = np.full((H, W), -1.0, np.float32)
+    ones = np.ones((H, W), np.float32)
+    # Hypotheses: (normal, offset) of planes in camera i (n.X = d): fronto-parallel ones at
+    # each depth, infinity (offset inf), and the ground itself at a few heights (a sweep of
+    # fronto-parallel planes matches the slanted ground only roughly, and the object's
+    # region starts just above it: without its own plane, ground pixels near the object won
+    # the object's score as often as not).
+    hyps = [(np.array([0, 0, 1.0]), z) for z in np.concatenate([z_obj, z_other])]
+    if plane is not None:
+        n_i = R[i] @ plane[0]
+        hyps += [(n_i, plane[1] + dz * radius + n_i @ t[i]) for dz in (-0.01, 0.0, 0.01)]
+    for n_h, z in hyps:
+        scores = []
+        for j in nbrs:
+            Rij = R[j] @ R[i].T
+            tij = t[j] - Rij @ t[i]
+            M = Rij if np.isinf(z) else Rij + np.outer(tij, n_h) / z
+            Hm = _cv_K(K[j]) @ M @ Ki_inv
+            warped = cv2.warpPerspective(grey[j], Hm, (W, H), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                         borderMode=cv2.BORDER_CONSTANT, borderValue=0)
+            valid = cv2.warpPerspective(ones, Hm, (W, H), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
+                                        borderMode=cv2.BORDER_CONSTANT, borderValue=0) > 0
+            scores.append(_ncc(a, a_mu, a_var, warped, valid, w, min_var))
+        s = np.sort(np.stack(scores), 0)[-cfg.best_of:].mean(0)
+        if np.isinf(z) or n_h[2] != 1.0 or n_h[0] != 0.0:
+            inside = np.zeros((H, W), bool)  # infinity and the ground: background
+        else:
+            X = C + z * ray_w
+            inside = np.linalg.norm(X - centre, axis=-1) < radius
+            if plane is not None:
+                n, d = plane
+                inside &= X @ n - d > 0.015 * radius
+        obj = np.where(inside, np.maximum(obj, s), obj)
+        bg = np.where(inside, bg, np.maximum(bg, s))
+    return obj, bg
+
+
+def ball_footprint(K, R, t, centre: np.ndarray, radius: float, size: tuple[int, int]) -> np.ndarray:
+    """Pixels [H, W] bool whose rays pass through the ball: the object can only be there."""
+    H, W = size
+    v, u = np.mgrid[0:H, 0:W].astype(np.float64) + 0.5
+    fx, fy, cx, cy = K
+    d = np.stack([(u - cx) / fx, (v - cy) / fy, np.ones_like(u)], -1) @ R  # world directions
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    oc = centre - (-R.T @ t)
+    along = d @ oc
+    perp2 = (oc @ oc) - along ** 2
+    return (perp2 < radius ** 2) & (along > 0)
+
+
+def grabcut(img_bgr: np.ndarray, fg: np.ndarray, bg: np.ndarray, prob_fg: np.ndarray, allowed: np.ndarray,
+            iters: int) -> np.ndarray:
+    """GrabCut with hard labels ``fg`` / ``bg``, probable object ``prob_fg`` and nothing
+    outside ``allowed``; the object mask [H, W] bool."""
+    m = np.where(prob_fg, cv2.GC_PR_FGD, cv2.GC_PR_BGD).astype(np.uint8)
+    m[bg | ~allowed] = cv2.GC_BGD
+    m[fg & allowed] = cv2.GC_FGD
+    if not (m == cv2.GC_FGD).any() and not (m == cv2.GC_PR_FGD).any():
+        return np.zeros(m.shape, bool)
+    bgd, fgd = np.zeros((1, 65)), np.zeros((1, 65))
+    try:
+        cv2.grabCut(img_bgr, m, None, bgd, fgd, iters, cv2.GC_INIT_WITH_MASK)
+    except cv2.error:  # one of the classes empty: keep the labels as they are
+        pass
+    return (m == cv2.GC_FGD) | (m == cv2.GC_PR_FGD)
+
+
+def keep_main(mask: np.ndarray, share: float = 0.1) -> np.ndarray:
+    """The mask without specks: connected parts of at least ``share`` of the largest's area."""
+    n, lab, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    if n <= 2:
+        return mask
+    area = stats[1:, cv2.CC_STAT_AREA]
+    keep = np.flatnonzero(area >= share * area.max()) + 1
+    return np.isin(lab, keep)
+
+
+def estimate_masks(frames: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray, points: np.ndarray | None,
+                   up: np.ndarray, cfg: SegmentConfig = SegmentConfig(), progress=None) -> tuple[np.ndarray, dict]:
+    """Object masks [N, H, W] bool of ``frames`` [N, H, W, 3] uint8 BGR seen by cameras K [N, 4],
+    R [N, 3, 3], t [N, 3] (world-to-camera), with COLMAP's sparse ``points`` [P, 3] (or None)
+    and the world ``up`` [3]; and what was found (centre, radius, plane, per-step figures)."""
+    N, H, W = frames.shape[:3]
+    C = -np.einsum("nji,nj->ni", R, t)
+    centre = look_at_point(R, C)
+    dist = float(np.linalg.norm(C - centre, axis=1).mean())
+    rng = np.random.default_rng(0)
+    plane = ground_plane(points, up, centre, dist, rng) if points is not None else None
+    radius = object_ball(points, plane, centre, dist)
+    grey = np.stack([cv2.cvtColor(f, cv2.COLOR_BGR2GRAY).astype(np.float32) for f in frames])
+    D = np.linalg.norm(C[:, None] - C[None], axis=-1) + np.eye(N) * 1e9
+    masks = []
+    # A window straddling the outline matches at the object's depth on both sides of it:
+    # hard object labels are pulled in by half a window.
+    shrink = np.ones((cfg.window, cfg.window), np.uint8)
+    for i in range(N):
+        nbrs = [int(j) for j in np.argsort(D[i])[:cfg.neighbours]]
+        obj, bg = sweep_scores(i, grey, K, R, t, nbrs, centre, radius, plane, cfg)
+        allowed = ball_footprint(K[i], R[i], t[i], centre, radius, (H, W))
+        fg_hard = cv2.erode(((obj > bg + cfg.confident) & (obj > 0.5)).astype(np.uint8), shrink) > 0
+        bg_hard = (bg > obj + cfg.confident) & (bg > 0.5)
+        m = grabcut(frames[i], fg_hard, bg_hard, (obj > bg + 0.05) & (obj > 0.3), allowed, cfg.grabcut_iters)
+        masks.append(keep_main(m))
+        if progress:
+            progress(i + 1, N)
+    masks = np.stack(masks)
+    info = {"centre": centre.tolist(), "radius": radius, "camera_distance": dist,
+            "ground_plane": None if plane is None else {"normal": plane[0].tolist(), "offset": plane[1]},
+            "object_fraction": float(masks.mean())}
+    return masks, info
