@@ -21,6 +21,7 @@ from omegaconf import MISSING, DictConfig
 from . import CONFIG_DIR
 from .errors import InputError
 from .priors.config import PriorConfig
+from .segment import SegmentConfig
 
 
 @dataclass
@@ -60,7 +61,10 @@ class PosesConfig:
 
 @dataclass
 class ObserveConfig:
-    masks: str = "given"  # given: the input's masks/ when it has them; none: ignore them
+    # auto: the input's masks/, else estimated from the posed colour frames (pipeline/segment.py),
+    # else none; given: masks/ when there are any; estimate: always estimated; none: no masks.
+    masks: str = "auto"
+    segment: SegmentConfig = field(default_factory=SegmentConfig)  # the estimate's settings
     depth_keep: str = "dense"  # dense | "<p>%" | <points per frame>
 
 
@@ -233,7 +237,7 @@ class ReconConfig:
                                     ("lin.variant", self.lin.variant, ("code", "vertices")),
                                     ("poses.camera_model", self.poses.camera_model,
                                      ("pinhole", "simple_radial", "radial", "opencv")),
-                                    ("observe.masks", self.observe.masks, ("given", "none")),
+                                    ("observe.masks", self.observe.masks, ("auto", "given", "estimate", "none")),
                                     ("deepsdf.bf16", str(self.deepsdf.bf16).lower(), ("auto", "on", "off"))):
             if value not in allowed:
                 raise InputError(key, f"must be {' or '.join(allowed)}, got {value!r}")

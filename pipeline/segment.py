@@ -49,13 +49,15 @@ def look_at_point(R: np.ndarray, C: np.ndarray) -> np.ndarray:
 
 
 def ground_plane(points: np.ndarray, up: np.ndarray, centre: np.ndarray, scale: float,
-                 rng: np.random.Generator) -> tuple[np.ndarray, float] | None:
+                 rng: np.random.Generator, tol: float = 0.01) -> tuple[np.ndarray, float] | None:
     """The dominant plane of the sparse points, (unit normal n pointing up, offset d: n.x = d)
     when it is roughly horizontal (within 30 degrees of ``up``), below the centre and holds
-    a fifth of the points; else None. RANSAC, inliers within 1% of ``scale``."""
+    a fifth of the points; else None. RANSAC, inliers within ``tol`` of ``scale``."""
     if len(points) < 50:
         return None
-    tol, best, best_n = 0.01 * scale, None, 0
+    if len(points) > 20000:
+        points = points[rng.choice(len(points), 20000, replace=False)]
+    tol, best, best_n = tol * scale, None, 0
     for _ in range(300):
         p = points[rng.choice(len(points), 3, replace=False)]
         n = np.cross(p[1] - p[0], p[2] - p[0])
@@ -118,9 +120,11 @@ def _ncc(a: np.ndarray, a_mu, a_var, b: np.ndarray, valid: np.ndarray, w: int, m
 
 
 def sweep_scores(i: int, grey: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray, nbrs: list[int],
-                 centre: np.ndarray, radius: float, plane, cfg: SegmentConfig) -> tuple[np.ndarray, np.ndarray]:
+                 centre: np.ndarray, radius: float, plane, cfg: SegmentConfig,
+                 points_out: list | None = None) -> tuple[np.ndarray, np.ndarray]:
     """(object score, background score) [H, W] of view ``i``: the best NCC over depth planes
-    whose point lies in the object's region, and over the others."""
+    whose point lies in the object's region, and over the others. ``points_out``: a list that
+    gets the world points [M, 3] of the pixels matched best (NCC > 0.8) at a finite depth."""
     N, H, W = grey.shape
     Ki = _cv_K(K[i])
     Ki_inv = np.linalg.inv(Ki)
@@ -144,6 +148,8 @@ def sweep_scores(i: int, grey: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.n
     obj = np.full((H, W), -1.0, np.float32)
     bg = np.full((H, W), -1.0, np.float32)
     ones = np.ones((H, W), np.float32)
+    best = np.full((H, W), -1.0, np.float32)
+    best_z = np.zeros((H, W))
     # Hypotheses: (normal, offset) of planes in camera i (n.X = d): fronto-parallel ones at
     # each depth, infinity (offset inf), and the ground itself at a few heights (a sweep of
     # fronto-parallel planes matches the slanted ground only roughly, and the object's
@@ -176,6 +182,12 @@ def sweep_scores(i: int, grey: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.n
                 inside &= X @ n - d > 0.015 * radius
         obj = np.where(inside, np.maximum(obj, s), obj)
         bg = np.where(inside, bg, np.maximum(bg, s))
+        if points_out is not None and n_h[2] == 1.0 and n_h[0] == 0.0 and np.isfinite(z):
+            better = s > best
+            best, best_z = np.where(better, s, best), np.where(better, z, best_z)
+    if points_out is not None:
+        sel = best > 0.8
+        points_out.append(C + best_z[sel][:, None] * ray_w[sel])
     return obj, bg
 
 
@@ -229,17 +241,24 @@ def estimate_masks(frames: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarr
     centre = look_at_point(R, C)
     dist = float(np.linalg.norm(C - centre, axis=1).mean())
     rng = np.random.default_rng(0)
-    plane = ground_plane(points, up, centre, dist, rng) if points is not None else None
-    radius = object_ball(points, plane, centre, dist)
     grey = np.stack([cv2.cvtColor(f, cv2.COLOR_BGR2GRAY).astype(np.float32) for f in frames])
     D = np.linalg.norm(C[:, None] - C[None], axis=-1) + np.eye(N) * 1e9
+    nbrs_of = lambda i: [int(j) for j in np.argsort(D[i])[:cfg.neighbours]]  # noqa: E731
+    stereo = points is None or len(points) < 50
+    if stereo:  # no SfM points (cameras given): the best-matched pixels of a few views instead
+        found = []
+        for i in np.linspace(0, N - 1, min(N, 4)).round().astype(int):
+            sweep_scores(int(i), grey, K, R, t, nbrs_of(i), centre, 0.4 * dist, None, cfg, found)
+        points = np.concatenate(found) if found else None
+    # Stereo points sit on the sweep's depth steps (about 2% of the distance apart).
+    plane = ground_plane(points, up, centre, dist, rng, 0.02 if stereo else 0.01) if points is not None else None
+    radius = object_ball(points, plane, centre, dist)
     masks = []
     # A window straddling the outline matches at the object's depth on both sides of it:
     # hard object labels are pulled in by half a window.
     shrink = np.ones((cfg.window, cfg.window), np.uint8)
     for i in range(N):
-        nbrs = [int(j) for j in np.argsort(D[i])[:cfg.neighbours]]
-        obj, bg = sweep_scores(i, grey, K, R, t, nbrs, centre, radius, plane, cfg)
+        obj, bg = sweep_scores(i, grey, K, R, t, nbrs_of(i), centre, radius, plane, cfg)
         allowed = ball_footprint(K[i], R[i], t[i], centre, radius, (H, W))
         fg_hard = cv2.erode(((obj > bg + cfg.confident) & (obj > 0.5)).astype(np.uint8), shrink) > 0
         bg_hard = (bg > obj + cfg.confident) & (bg > 0.5)
@@ -250,5 +269,5 @@ def estimate_masks(frames: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarr
     masks = np.stack(masks)
     info = {"centre": centre.tolist(), "radius": radius, "camera_distance": dist,
             "ground_plane": None if plane is None else {"normal": plane[0].tolist(), "offset": plane[1]},
-            "object_fraction": float(masks.mean())}
+            "object_fraction": float(masks.mean()), "points_from": "stereo" if stereo else "sfm"}
     return masks, info

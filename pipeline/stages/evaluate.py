@@ -119,9 +119,10 @@ def _markdown(cfg, report: dict, metrics: dict, workdir: Path, pictures: list[Pa
         lines.append(f"| {s} | {v['seconds']}{' (done before)' if v['skipped'] else ''} | {extra} |")
     lines += ["", "## Pictures", ""]
     lines += [f"![{p.stem}]({p.relative_to(workdir)})" for p in pictures]
-    lines += ["", "Overlays (green: the fit's silhouette, red: the mask's outline), the loss and silhouette IoU "
-              "per step, and the mesh (canonical frame) from three sides. Previews during the fit: "
-              "`optim/previews/`."]
+    lines += ["", "Overlays (green: the fit's silhouette, red: the mask's outline), "
+              + ("the estimated masks (green), " if any(p.stem == "masks_estimated" for p in pictures) else "")
+              + "the loss and silhouette IoU per step, and the mesh (canonical frame) from three sides. "
+              "Previews during the fit: `optim/previews/`."]
     return "\n".join(lines) + "\n"
 
 
@@ -134,6 +135,8 @@ def _pictures(workdir: Path) -> list[Path]:
     out = workdir / "report"
     out.mkdir(exist_ok=True)
     made = sorted((workdir / "overlays").glob("*.png"))[:3]
+    if (workdir / "observe" / "masks_estimated.png").exists():  # observe estimated the masks
+        made.append(workdir / "observe" / "masks_estimated.png")
     rows = read_fit_log(workdir)
     if rows:
         fit_curves(rows, out / "curves.png")

@@ -1,6 +1,9 @@
 """Stage ``observe``: masks and depth, checked against the frames and normalised.
 
 Masks: PNG, nonzero = object (``observe.masks=none`` leaves them out: DIST on depth alone).
+Without masks/ (``observe.masks=auto``, the default) or with ``observe.masks=estimate`` they
+are estimated from the posed colour frames (``pipeline/segment.py``) and written to
+``observe/masks_estimated/`` with a contact sheet ``observe/masks_estimated.png``.
 Depth: 16-bit PNG in millimetres (0 = missing) or ``.npy`` in metres (0 or NaN = missing).
 Both are matched to frames by file stem, must cover every frame and have the frames' source size, and are resampled (nearest) to the ingested size. Optional
 Where poses found lens distortion, both are undistorted (as the frames were) before the
@@ -14,11 +17,11 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .. import lens
+from .. import lens, segment
 from ..errors import InputError
-from ..formats import (CAMERAS, read_cameras, read_depth, read_frame_index, read_mask, read_observations,
-                       write_observations)
-from .contract import StageResult, cached, done_summary, settings_hash
+from ..formats import (CAMERAS, read_cameras, read_depth, read_frame, read_frame_index, read_mask, read_observations,
+                       write_mask, write_observations)
+from .contract import StageResult, cached, done_summary, input_text, settings_hash
 
 NAME = "observe"
 KEY_FIGURE = "mask_fraction"
@@ -69,18 +72,64 @@ def sparsify(depth: np.ndarray, keep, seed: int) -> np.ndarray:
     return out
 
 
-def _observe(cfg, frames: list[dict], mfiles, dfiles, size_src, size, workdir: Path, cams) -> dict:
+def mask_source(cfg, has_files: bool, colour: bool, views: int) -> str | None:
+    """Where this run's masks come from: "given" (masks/), "estimate" or None."""
+    mode = cfg.observe.masks
+    if mode == "none":
+        return None
+    if mode == "given" or (mode == "auto" and has_files):
+        return "given" if has_files else None
+    if not colour or views < 2:
+        if mode == "estimate":
+            raise InputError(Path(cfg.input), "observe.masks=estimate needs colour frames and at least 2 posed views")
+        return None
+    return "estimate"
+
+
+def _estimate(cfg, workdir: Path, cams, progress) -> tuple[np.ndarray, dict]:
+    """Masks from the posed frames (and COLMAP's points where SfM ran), their files and sheet."""
+    from .align import up_direction
+
+    frames = np.stack([read_frame(workdir, n) for n in cams.names])
+    pts_file = workdir / "points3D.npy"
+    pts = np.load(pts_file) if pts_file.exists() else None
+    seg = segment.SegmentConfig(**{k: getattr(cfg.observe.segment, k) for k in segment.SegmentConfig.__dataclass_fields__})
+    bar = (lambda i, n: progress(i, n, "estimating masks")) if progress else None  # noqa: E731
+    masks, info = segment.estimate_masks(frames, cams.Ks, cams.R, cams.t, pts, up_direction(cams.camera()), seg, bar)
+    out = workdir / "observe" / "masks_estimated"
+    out.mkdir(parents=True, exist_ok=True)
+    for n, m in zip(cams.names, masks):
+        write_mask(out / f"{n}.png", m)
+    picks = np.linspace(0, len(masks) - 1, min(6, len(masks))).round().astype(int)
+    sheet = []
+    for i in picks:
+        f = frames[i].copy()
+        f[masks[i]] = (0.5 * f[masks[i]] + np.array([0, 110, 0])).astype(np.uint8)
+        edge = cv2.morphologyEx(masks[i].astype(np.uint8), cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 0
+        f[edge] = (0, 255, 0)
+        sheet.append(f)
+    cv2.imwrite(str(workdir / "observe" / "masks_estimated.png"), np.concatenate(sheet, 1))
+    return masks, {"masks_source": "estimated", "ground_plane": info["ground_plane"] is not None,
+                   "object_radius": round(info["radius"] / info["camera_distance"], 3)}
+
+
+def _observe(cfg, frames: list[dict], mfiles, dfiles, size_src, size, workdir: Path, cams, source,
+             progress=None) -> dict:
     src = Path(cfg.input)
     colour_only = cfg.method == "lin" or cfg.optim.w_photo > 0  # frames compared with each other
-    if not (mfiles or dfiles or colour_only):
+    if not (mfiles or dfiles or colour_only or source == "estimate"):
         raise InputError(src, "no masks/ and no depth/: nothing to fit the shape to (observation=photometric "
                               "fits the colours alone)")
-    summary = {"masks": bool(mfiles), "depth": bool(dfiles)}
+    summary = {"masks": bool(mfiles) or source == "estimate", "depth": bool(dfiles)}
     maps = None if cams.distortion is None else lens.undistort_maps(cams.K, cams.distortion, size)
     fix = (lambda a, kind: a) if maps is None else (lambda a, kind: lens.undistort(a, maps, kind))  # noqa: E731
     masks = depth = None
     if mfiles:
         masks = np.stack([fix(_mask(p, size_src, size), "mask") for p in _match(mfiles, frames, src / "masks")])
+    elif source == "estimate":  # the frames are undistorted already
+        masks, more = _estimate(cfg, workdir, cams, progress)
+        summary.update(more)
+    if masks is not None:
         summary["mask_fraction"] = round(float(masks.mean()), 4)
     if dfiles:
         depth = np.stack([fix(_resized(read_depth(p), p, "depth", size_src, size), "depth")
@@ -102,13 +151,17 @@ def run(cfg, workdir: Path, progress=None) -> StageResult:
     names = cams.names
     by_name = {f["name"]: f for f in index.frames}
     frames = [by_name[n] for n in names]
-    mfiles = _files(src / "masks", (".png", ".jpg")) if cfg.observe.masks == "given" else {}
+    mfiles = _files(src / "masks", (".png", ".jpg"))
+    source = mask_source(cfg, bool(mfiles), index.colour, len(names))
+    mfiles = mfiles if source == "given" else {}
     dfiles = _files(src / "depth", (".png", ".npy"))
     dist = None if cams.distortion is None else cams.distortion.tolist()
-    key = settings_hash(cfg.observe, names, index.size, dist, {k: p.stat().st_mtime_ns for k, p in {**mfiles, **dfiles}.items()})
-    outputs = (["observe/masks.npy"] if mfiles else []) + (["observe/depth.npy"] if dfiles else [])
+    seen = input_text(workdir, CAMERAS, "poses") if source == "estimate" else None  # the estimate's input
+    key = settings_hash(cfg.observe, source, seen, names, index.size, dist, {k: p.stat().st_mtime_ns for k, p in {**mfiles, **dfiles}.items()})
+    outputs = (["observe/masks.npy"] if source else []) + (["observe/depth.npy"] if dfiles else [])
     return cached(workdir, NAME, key, outputs,
-                  lambda: _observe(cfg, frames, mfiles, dfiles, index.source_size, index.size, workdir, cams))
+                  lambda: _observe(cfg, frames, mfiles, dfiles, index.source_size, index.size, workdir, cams, source,
+                                   progress))
 
 
 def observations(workdir: Path) -> tuple[np.ndarray | None, np.ndarray | None]:

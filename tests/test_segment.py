@@ -1,0 +1,100 @@
+"""Masks estimated from posed frames: the geometry helpers against closed forms, the estimate
+against the simulator's true masks, and observe choosing given / estimated / no masks."""
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+import dist_core as dc
+from pipeline import segment
+from pipeline.config import compose as recon_compose
+from pipeline.errors import InputError
+from pipeline.formats import read_cameras, read_mask
+from pipeline.sim.config import compose
+from pipeline.sim.runner import run
+from pipeline.stages import ingest, observe, poses
+
+
+def test_look_at_point_and_ball_footprint():
+    rng = np.random.default_rng(1)
+    target = np.array([0.3, -0.2, 1.0])
+    eyes = target + rng.normal(size=(6, 3)) * 3
+    cams = dc.Camera.look_at(eyes, target, [0.0, -1.0, 0.0], [100.0, 100.0, 40.0, 30.0], (60, 80),
+                             dtype=torch.float64)
+    R, t = cams.R.numpy(), cams.t.numpy()
+    C = -np.einsum("nji,nj->ni", R, t)
+    assert np.allclose(segment.look_at_point(R, C), target, atol=1e-9)
+    # The footprint of a ball is the set of pixels whose ray passes within its radius.
+    foot = segment.ball_footprint(cams.K[0].numpy(), R[0], t[0], target, 0.5, (60, 80))
+    d = np.linalg.norm(C[0] - target)
+    r_px = 100.0 * 0.5 / np.sqrt(d ** 2 - 0.25)  # tangent cone's half-angle, at the image centre
+    v, u = np.mgrid[0:60, 0:80] + 0.5
+    far = np.hypot(u - 40, v - 30)
+    assert foot[far < r_px - 1.5].all() and not foot[far > r_px + 1.5].any()
+
+
+def test_ground_plane_from_points():
+    rng = np.random.default_rng(0)
+    up = np.array([0.0, -1.0, 0.0])  # OpenCV world: y down
+    ground = np.c_[rng.uniform(-2, 2, 600), np.full(600, 0.5), rng.uniform(-2, 2, 600)]
+    ground += rng.normal(scale=0.003, size=ground.shape)
+    obj = rng.normal(scale=0.2, size=(300, 3)) + [0, 0, 0]
+    n, d = segment.ground_plane(np.r_[ground, obj], up, np.zeros(3), 4.0, rng)
+    assert np.allclose(n, up, atol=0.01) and abs(d + 0.5) < 0.01
+    assert segment.ground_plane(obj, up, np.zeros(3), 4.0, rng) is None  # no plane holds a fifth
+
+
+def test_mask_source():
+    cfg = recon_compose("recon", ["input=x", "workdir=y"])
+    assert observe.mask_source(cfg, True, True, 8) == "given"
+    assert observe.mask_source(cfg, False, True, 8) == "estimate"
+    assert observe.mask_source(cfg, False, False, 8) is None  # depth alone: nothing to segment
+    assert observe.mask_source(cfg, False, True, 1) is None
+    cfg.observe.masks = "estimate"
+    assert observe.mask_source(cfg, True, True, 8) == "estimate"
+    with pytest.raises(InputError, match="needs colour frames and at least 2 posed views"):
+        observe.mask_source(cfg, False, False, 8)
+    cfg.observe.masks = "given"
+    assert observe.mask_source(cfg, False, True, 8) is None
+
+
+@pytest.fixture(scope="module")
+def chair(tmp_path_factory):
+    scene = tmp_path_factory.mktemp("seg") / "chair"
+    run(compose([f"out={scene}", "scene=handheld", "shape.category=chair", "shape.seed=0", "shape.resolution=96",
+                 "scene.cameras=given", "scene.trajectory.frames=12"]))
+    return scene
+
+
+def test_estimated_masks_match_the_true_ones(chair, tmp_path):
+    """Given cameras (no SfM points: the ground comes from stereo points), no masks/: observe
+    estimates them; against the simulator's masks the mean IoU is at least 0.85."""
+    src = tmp_path / "nomask"
+    shutil.copytree(chair, src)
+    shutil.rmtree(src / "masks")
+    wd = tmp_path / "w"
+    cfg = recon_compose("recon", [f"input={src}", f"workdir={wd}"])
+    for stage in (ingest, poses):
+        stage.run(cfg, wd)
+    res = observe.run(cfg, wd)
+    assert res.summary["masks_source"] == "estimated" and res.summary["ground_plane"]
+    masks, _ = observe.observations(wd)
+    names = read_cameras(wd / "cameras.json").names
+    truth = np.stack([read_mask(chair / "masks" / f"{n}.png") > 0 for n in names])
+    iou = [(a & b).sum() / (a | b).sum() for a, b in zip(masks, truth)]
+    assert np.mean(iou) >= 0.85, iou
+    assert len(list((wd / "observe" / "masks_estimated").glob("*.png"))) == len(names)
+    assert cv2.imread(str(wd / "observe" / "masks_estimated.png")) is not None
+    # A rerun keeps them; given masks, when they appear, replace them.
+    assert not observe.run(cfg, wd).ran
+    shutil.copytree(chair / "masks", src / "masks")
+    res = observe.run(cfg, wd)
+    assert res.ran and "masks_source" not in res.summary
+    assert (observe.observations(wd)[0] == truth).all()
+    assert json.loads((wd / "observe.done.json").read_text())
