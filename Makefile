@@ -5,7 +5,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: setup test test-all bench demo quality tables tables-quick sizes clean
+.PHONY: setup test test-all bench demo demo-nomask quality tables tables-quick sizes clean
 
 setup: $(STAMP)
 
@@ -38,6 +38,10 @@ demo: setup
 		echo "make demo: the pipeline is here but the shipped chair prior (models/chair) is not yet;"; \
 		echo "  with your own prior: $(VENV)/bin/dist-recon examples/demo prior_dir=<folder in DeepSDF layout>"; \
 	fi
+
+# The demo scene from its frames alone: masks estimated (observe.masks=estimate), COLMAP poses.
+demo-nomask: setup
+	$(VENV)/bin/dist-recon examples/demo observe.masks=estimate workdir=outputs/demo-nomask
 
 # The pipeline's quality table (README): pmo_ground scenes of held-out shapes, true cameras and COLMAP.
 quality: setup

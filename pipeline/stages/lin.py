@@ -270,7 +270,7 @@ def fit(cfg, workdir: Path, key: str, progress=None) -> dict:
     for g in groups:
         g["lr"] = g["base_lr"]
     opt = torch.optim.Adam(groups)
-    ckpt, notes = _load_checkpoint(workdir, key)
+    ckpt, notes = _load_checkpoint(workdir, key, "cpu")  # Open3D casts on the CPU: lin stays there
     t0 = time.perf_counter()
     if ckpt is not None and ckpt.get("lin_layout") == CKPT_LAYOUT:
         st = ckpt["state"]

@@ -1,0 +1,112 @@
+"""How good the estimated masks are, by one command:
+
+    python -m pipeline.experiments.masks [--scenes handheld pmo_ground] [--categories chair table car]
+                                         [--n 5] [--cameras given|intrinsics] [--out docs/masks] [--work outputs/masks]
+
+For each scene preset, category and the first ``--n`` held-out seeds of its prior
+(``source.test_seeds``), the simulator makes the scene (``--cameras given``: the true cameras,
+so the masks alone are measured; ``intrinsics``: COLMAP finds the poses first, as for a
+phone clip), and ``dist-recon``'s ingest, poses and observe stages run with
+``observe.masks=estimate``; the estimate is compared with the simulator's masks (IoU per view,
+at the ingested size). Resumable: a finished scene is read back from ``<work>/runs/<tag>/iou.json``.
+Writes ``<out>.md`` (means per preset and category, and overall) and ``<out>.json``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+from omegaconf import OmegaConf
+
+from ..formats import read_cameras, read_mask
+from ..priors.load import MODELS
+from .common import fmt, run_logged, tool
+
+
+def one(scene_name: str, category: str, seed: int, cameras: str, work: Path) -> dict:
+    tag = f"{scene_name}-{category}-{seed:05d}-{cameras}"
+    scene, run = work / "scenes" / tag, work / "runs" / tag
+    done = run / "iou.json"
+    if done.exists():
+        return json.loads(done.read_text())
+    if not (scene / "meta.json").exists():
+        rc = run_logged([tool("dist-sim"), f"scene={scene_name}", f"out={scene}", f"shape.category={category}",
+                         f"shape.seed={seed}", f"scene.cameras={cameras}"], work / "logs" / f"{tag}.log")
+        if rc:
+            raise SystemExit(f"dist-sim failed for {tag}: see {work / 'logs' / (tag + '.log')}")
+    t0 = time.perf_counter()
+    for stage in ("ingest", "poses", "observe"):
+        rc = run_logged([tool("dist-recon"), str(scene), f"prior={category}", f"workdir={run}", f"only={stage}",
+                         "observe.masks=estimate", "threads=1"], work / "logs" / f"{tag}.log")
+        if rc:
+            res = {"tag": tag, "scene": scene_name, "category": category, "seed": seed, "failed": stage}
+            done.parent.mkdir(parents=True, exist_ok=True)
+            done.write_text(json.dumps(res))
+            return res
+    seconds = json.loads((run / "observe.done.json").read_text()).get("seconds")
+    est = np.load(run / "observe" / "masks.npy")
+    cams = read_cameras(run / "cameras.json")
+    H, W = est.shape[1:]
+    truth = np.stack([cv2.resize((read_mask(scene / "masks" / f"{n}.png") > 0).astype(np.uint8), (W, H),
+                                 interpolation=cv2.INTER_AREA) > 0 for n in cams.names])
+    iou = [float((a & b).sum() / max((a | b).sum(), 1)) for a, b in zip(est, truth)]
+    res = {"tag": tag, "scene": scene_name, "category": category, "seed": seed, "cameras": cameras,
+           "views": len(iou), "mean_iou": float(np.mean(iou)), "min_iou": float(np.min(iou)), "iou": iou,
+           "observe_seconds": seconds, "wall_seconds": round(time.perf_counter() - t0, 1)}
+    done.write_text(json.dumps(res))
+    return res
+
+
+def table(rows: list[dict], args) -> str:
+    ok = [r for r in rows if "mean_iou" in r]
+    lines = ["# Estimated masks against the simulator's", "",
+             f"`python -m pipeline.experiments.masks --scenes {' '.join(args.scenes)} --categories "
+             f"{' '.join(args.categories)} --n {args.n} --cameras {args.cameras}`", "",
+             "Mean over views of the IoU with the true mask, per scene, then the mean of the scenes.", "",
+             "| preset | category | scenes | mean IoU | worst scene | worst view |", "|---|---|---|---|---|---|"]
+    for s in args.scenes:
+        for c in args.categories:
+            g = [r for r in ok if r["scene"] == s and r["category"] == c]
+            if g:
+                lines.append(f"| {s} | {c} | {len(g)} | {fmt(np.mean([r['mean_iou'] for r in g]))} | "
+                             f"{fmt(min(r['mean_iou'] for r in g))} | {fmt(min(r['min_iou'] for r in g))} |")
+    if ok:
+        lines += ["", f"All {len(ok)} scenes: mean IoU **{fmt(np.mean([r['mean_iou'] for r in ok]))}**, "
+                      f"median observe stage {fmt(float(np.median([r['observe_seconds'] for r in ok])), 1)} s "
+                      f"(one thread)."]
+    failed = [r for r in rows if "failed" in r]
+    if failed:
+        lines += ["", "Failed: " + ", ".join(f"{r['tag']} ({r['failed']})" for r in failed)]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(prog="python -m pipeline.experiments.masks", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--scenes", nargs="+", default=["handheld", "pmo_ground"])
+    ap.add_argument("--categories", nargs="+", default=["chair", "table", "car"])
+    ap.add_argument("--n", type=int, default=5)
+    ap.add_argument("--cameras", choices=["given", "intrinsics"], default="given")
+    ap.add_argument("--out", default="docs/masks")
+    ap.add_argument("--work", default="outputs/masks")
+    args = ap.parse_args(argv)
+    rows = []
+    for c in args.categories:
+        seeds = list(OmegaConf.load(MODELS / c / "config.yaml").prior.source.test_seeds)
+        seeds = list(range(seeds[0], seeds[1])) if len(seeds) == 2 else seeds  # a [start, stop) range
+        for s in args.scenes:
+            for seed in seeds[: args.n]:
+                rows.append(one(s, c, int(seed), args.cameras, Path(args.work)))
+                print(f"{rows[-1]['tag']}: {fmt(rows[-1].get('mean_iou'))}", flush=True)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.with_suffix(".md").write_text(table(rows, args))
+    out.with_suffix(".json").write_text(json.dumps(rows, indent=1))
+    print(table(rows, args))
+
+
+if __name__ == "__main__":
+    main()
