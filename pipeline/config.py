@@ -52,6 +52,9 @@ class PosesConfig:
     min_frames: int = 5  # frames COLMAP must register (given poses: one is enough)
     exhaustive_max: int = 40  # exhaustive matching up to this many frames, sequential above
     overlap: int = 10  # sequential matching window
+    # Sequential matching also matches the first this many frames with the last this many:
+    # an orbit ends where it began, and without the pairs the loop stays open (0: off).
+    loop_closure: int = 5
     focal_prior: float = 1.2  # focal = this * longer side when no intrinsics are given
     threads: int = 1  # COLMAP threads (extraction, matching, mapping); 1 with the seed: repeatable poses
     # The lens COLMAP fits, one for all frames: pinhole | simple_radial (k1) | radial (k1, k2)

@@ -303,6 +303,36 @@ def test_colmap_poses_repeat_exactly_for_the_same_frames(tmp_path):
         np.testing.assert_array_equal(centres[0][n], centres[1][n])
 
 
+def test_sequential_matching_closes_the_loop(tmp_path):
+    """Sequential matching pairs each frame with its next few only; poses.loop_closure adds
+    the first k frames against the last k (an orbit ends where it began)."""
+    import pycolmap
+
+    from pipeline.config import compose
+    from pipeline.stages import poses
+
+    demo = Path(__file__).parents[1] / "examples" / "demo" / "images"
+    frames = sorted(demo.glob("*.png"))[::2]
+    size = cv2.imread(str(frames[0])).shape[1::-1]
+    K = json.loads((demo.parent / "cameras.json").read_text())["K"]
+    matched = {}
+    for loop in (0, 2):
+        wd = tmp_path / f"loop{loop}"
+        (wd / "frames").mkdir(parents=True)
+        for f in frames:
+            shutil.copy(f, wd / "frames" / f.name)
+        cfg = compose("recon", overrides=[f"input={demo.parent}", f"workdir={wd}", "poses.exhaustive_max=4",
+                                          "poses.overlap=2", f"poses.loop_closure={loop}"])
+        poses.run_colmap(cfg, wd, [f.stem for f in frames], size, np.array(K))
+        db = pycolmap.Database.open(wd / "colmap" / "database.db")
+        ids = {im.name: im.image_id for im in db.read_all_images()}
+        first, last = ids[frames[0].name], ids[frames[-1].name]
+        near = ids[frames[1].name]
+        matched[loop] = (db.exists_matches(first, last), db.exists_matches(first, near))
+        db.close()
+    assert matched[0] == (False, True) and matched[2] == (True, True)
+
+
 def test_ingest_streams_a_video_and_keeps_the_sharpest_frame_of_each_stride_window(tmp_path):
     """stride=3 over a video whose middle frame of every three is the sharp one: those are
     kept, and the frames written are the decoded frames resized (one pass to score, one to

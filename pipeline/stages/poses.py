@@ -138,6 +138,13 @@ def run_colmap(cfg, workdir: Path, names: list[str], size: tuple[int, int], K_kn
         else:
             pycolmap.match_sequential(db, matching_options=matching, verification_options=verification,
                                       pairing_options=pycolmap.SequentialPairingOptions(overlap=cfg.poses.overlap))
+            k = min(int(cfg.poses.loop_closure), len(names) // 2)
+            if k > 0:  # no vocabulary tree here (none can be downloaded): the loop's pairs by name
+                files = sorted(p.name for p in (workdir / images).iterdir())
+                pairs = col / "loop_pairs.txt"
+                pairs.write_text("".join(f"{a} {b}\n" for a in files[:k] for b in files[-k:]))
+                pycolmap.match_image_pairs(db, matching_options=matching, verification_options=verification,
+                                           pairing_options=pycolmap.ImportedPairingOptions(match_list_path=pairs))
         models = pycolmap.incremental_mapping(db, workdir / images, col / "sparse", options=opts)
     if not models:
         raise InputError(workdir / "colmap", "COLMAP reconstructed no model (too little texture or overlap?)")
