@@ -29,9 +29,10 @@ import numpy as np
 @dataclass
 class SegmentConfig:
     neighbours: int = 4  # views warped onto each view
-    best_of: int = 2  # of their scores, the mean of the best this many (occlusions)
+    best_of: int = 3  # of their scores, the mean of the best this many (occlusions, periodic texture)
     object_planes: int = 40  # depth hypotheses through the object's ball
     other_planes: int = 24  # nearer and farther ones, and infinity
+    level_planes: int = 16  # planes level with the ground through the object's ball
     window: int = 7  # NCC window (pixels)
     min_texture: float = 4.0  # grey-level std below which a window decides nothing
     confident: float = 0.15  # score margin for a hard label
@@ -150,16 +151,21 @@ def sweep_scores(i: int, grey: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.n
     ones = np.ones((H, W), np.float32)
     best = np.full((H, W), -1.0, np.float32)
     best_z = np.zeros((H, W))
-    # Hypotheses: (normal, offset) of planes in camera i (n.X = d): fronto-parallel ones at
-    # each depth, infinity (offset inf), and the ground itself at a few heights (a sweep of
-    # fronto-parallel planes matches the slanted ground only roughly, and the object's
-    # region starts just above it: without its own plane, ground pixels near the object won
-    # the object's score as often as not).
-    hyps = [(np.array([0, 0, 1.0]), z) for z in np.concatenate([z_obj, z_other])]
+    # Hypotheses (normal, offset, kind) of planes in camera i (n.X = d): fronto-parallel ones
+    # at each depth, infinity, the ground itself at a few heights (a sweep of fronto-parallel
+    # planes matches the slanted ground only roughly, and the object's region starts just
+    # above it: without its own plane, ground pixels near the object won the object's score as
+    # often as not), and planes level with the ground through the object's ball (table tops
+    # and seats seen from above are slanted just as much).
+    front = np.array([0, 0, 1.0])
+    hyps = [(front, z, "sweep") for z in z_obj] + [(front, z, "far") for z in z_other]
     if plane is not None:
         n_i = R[i] @ plane[0]
-        hyps += [(n_i, plane[1] + dz * radius + n_i @ t[i]) for dz in (-0.01, 0.0, 0.01)]
-    for n_h, z in hyps:
+        hyps += [(n_i, plane[1] + dz * radius + n_i @ t[i], "ground") for dz in (-0.01, 0.0, 0.01)]
+        top = float(plane[0] @ centre - plane[1]) + radius
+        hyps += [(n_i, plane[1] + h + n_i @ t[i], "level")
+                 for h in np.linspace(0.03 * radius, top, cfg.level_planes) if h > 0]
+    for n_h, z, kind in hyps:
         scores = []
         for j in nbrs:
             Rij = R[j] @ R[i].T
@@ -172,22 +178,22 @@ def sweep_scores(i: int, grey: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.n
                                         borderMode=cv2.BORDER_CONSTANT, borderValue=0) > 0
             scores.append(_ncc(a, a_mu, a_var, warped, valid, w, min_var))
         s = np.sort(np.stack(scores), 0)[-cfg.best_of:].mean(0)
-        if np.isinf(z) or n_h[2] != 1.0 or n_h[0] != 0.0:
-            inside = np.zeros((H, W), bool)  # infinity and the ground: background
-        else:
-            X = C + z * ray_w
-            inside = np.linalg.norm(X - centre, axis=-1) < radius
+        inside = np.zeros((H, W), bool)  # infinity and the ground: background
+        if kind in ("sweep", "level", "far") and np.isfinite(z):
+            lam = z / (pix @ n_h)  # each pixel's z-depth on this plane
+            X = C + lam[..., None] * ray_w
+            inside = (lam > 0) & (np.linalg.norm(X - centre, axis=-1) < radius)
             if plane is not None:
                 n, d = plane
                 inside &= X @ n - d > 0.015 * radius
         obj = np.where(inside, np.maximum(obj, s), obj)
         bg = np.where(inside, bg, np.maximum(bg, s))
-        if points_out is not None and n_h[2] == 1.0 and n_h[0] == 0.0 and np.isfinite(z):
+        if points_out is not None and kind != "ground" and np.isfinite(z):
             better = s > best
-            best, best_z = np.where(better, s, best), np.where(better, z, best_z)
+            best, best_z = np.where(better, s, best), np.where(better, z / (pix @ n_h), best_z)
     if points_out is not None:
         sel = best > 0.8
-        points_out.append(C + best_z[sel][:, None] * ray_w[sel])
+        points_out.append(C + best_z[sel][:, None] * ray_w[sel])  # z-depth times the z = 1 ray
     return obj, bg
 
 
@@ -221,14 +227,19 @@ def grabcut(img_bgr: np.ndarray, fg: np.ndarray, bg: np.ndarray, prob_fg: np.nda
     return (m == cv2.GC_FGD) | (m == cv2.GC_PR_FGD)
 
 
-def keep_main(mask: np.ndarray, share: float = 0.1) -> np.ndarray:
-    """The mask without specks: connected parts of at least ``share`` of the largest's area."""
+def keep_main(mask: np.ndarray, seeds: np.ndarray | None = None, share: float = 0.1) -> np.ndarray:
+    """The mask without specks: of its connected parts that hold a ``seeds`` pixel (all parts
+    when none does), those of at least ``share`` of the largest one's area."""
     n, lab, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
     if n <= 2:
         return mask
-    area = stats[1:, cv2.CC_STAT_AREA]
-    keep = np.flatnonzero(area >= share * area.max()) + 1
-    return np.isin(lab, keep)
+    cand = np.arange(1, n)
+    if seeds is not None:
+        seeded = np.unique(lab[seeds & mask])
+        if (seeded > 0).any():
+            cand = seeded[seeded > 0]
+    area = stats[cand, cv2.CC_STAT_AREA]
+    return np.isin(lab, cand[area >= share * area.max()])
 
 
 def estimate_masks(frames: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray, points: np.ndarray | None,
@@ -260,10 +271,13 @@ def estimate_masks(frames: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarr
     for i in range(N):
         obj, bg = sweep_scores(i, grey, K, R, t, nbrs_of(i), centre, radius, plane, cfg)
         allowed = ball_footprint(K[i], R[i], t[i], centre, radius, (H, W))
-        fg_hard = cv2.erode(((obj > bg + cfg.confident) & (obj > 0.5)).astype(np.uint8), shrink) > 0
+        sure = (obj > bg + cfg.confident) & (obj > 0.5) & allowed
+        fg_hard = cv2.erode(sure.astype(np.uint8), shrink) > 0
         bg_hard = (bg > obj + cfg.confident) & (bg > 0.5)
         m = grabcut(frames[i], fg_hard, bg_hard, (obj > bg + 0.05) & (obj > 0.3), allowed, cfg.grabcut_iters)
-        masks.append(keep_main(m))
+        # The object is the part the stereo is sure of, not a patch of background GrabCut
+        # liked better (a table seen edge-on: its thin top gave few sure pixels).
+        masks.append(keep_main(m, sure))
         if progress:
             progress(i + 1, N)
     masks = np.stack(masks)
