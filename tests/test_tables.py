@@ -54,10 +54,10 @@ def test_observation_modes_set_what_the_fit_uses():
     base = ["input=/x", "workdir=/y"]
     got = {o: compose("recon", base + [f"observation={o}"]) for o in tables.OBSERVATIONS}
     assert got["depth"].observe.masks == "none" and got["depth"].optim.w_depth == 1
-    assert got["silhouette"].observe.masks == "given" and got["silhouette"].optim.w_depth == 0
-    assert got["silhouette_depth"].optim.w_depth == 1 and got["silhouette_depth"].observe.masks == "given"
+    assert got["silhouette"].observe.masks == "auto" and got["silhouette"].optim.w_depth == 0  # masks/, else estimated
+    assert got["silhouette_depth"].optim.w_depth == 1 and got["silhouette_depth"].observe.masks == "auto"
     assert got["photometric"].optim.w_photo > 0 and got["photometric"].optim.w_depth == 0
-    assert compose("recon", base).observe.masks == "given"  # no mode: everything the input has
+    assert compose("recon", base).observe.masks == "auto"  # no mode: everything the input has
 
 
 def test_deepsdf_method_and_depth_only_on_one_view(single, tmp_path):  # noqa: F811

@@ -210,7 +210,7 @@ def sparse_scene(shape: Shape, work: Path, levels: list[str], overrides: list[st
         for job in sweep(scene, runs / method, sweeps, base + fixed, n, log):
             rep = json.loads((job / "report.json").read_text())
             st = rep["settings"]
-            name = method if method == "deepsdf" else ("dist_mask" if st["observe"]["masks"] == "given" else "dist")
+            name = method if method == "deepsdf" else ("dist" if st["observe"]["masks"] == "none" else "dist_mask")
             rows.append({"category": shape.category, "shape": shape.name, "method": name,
                          "level": str(st["observe"]["depth_keep"]), "chamfer_x1000": rep["chamfer_x1000"],
                          "seconds": job_seconds(job), "run": str(job)})
