@@ -7,7 +7,7 @@ tangential(p1, p2)``. The pipeline undistorts once, after poses, into a pinhole 
 the same K, so everything after it (masks, depth, the renderer) stays pinhole.
 
 K here is ours, ``(fx, fy, cx, cy)`` with pixel centres at ``i + 0.5``; OpenCV puts them at
-integers, hence the half-pixel shift in ``_cv_matrix``.
+integers, hence the half-pixel shift in ``cv_matrix``.
 """
 from __future__ import annotations
 
@@ -62,7 +62,8 @@ def colmap_params(model: str, K: np.ndarray, distortion: np.ndarray | None) -> l
     return [float(v) for v in intr] + [float(d.get(k, 0.0)) for k in extra]
 
 
-def _cv_matrix(K) -> np.ndarray:
+def cv_matrix(K) -> np.ndarray:
+    """Our K (fx, fy, cx, cy) as OpenCV's 3x3 camera matrix (pixel centres at integers)."""
     fx, fy, cx, cy = (float(v) for v in K)
     return np.array([[fx, 0, cx - 0.5], [0, fy, cy - 0.5], [0, 0, 1]])
 
@@ -90,7 +91,7 @@ def undistort_pixels(uv: np.ndarray, K, d: np.ndarray) -> np.ndarray:
 def undistort_maps(K, d: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
     """cv2.remap maps [H, W] that undistort an image of ``size`` (W, H) into the pinhole
     camera with the same K."""
-    Kc = _cv_matrix(K)
+    Kc = cv_matrix(K)
     return cv2.initUndistortRectifyMap(Kc, np.asarray(d, np.float64), None, Kc, tuple(size), cv2.CV_32FC1)
 
 

@@ -25,6 +25,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from .lens import cv_matrix
+
 
 @dataclass
 class SegmentConfig:
@@ -39,14 +41,19 @@ class SegmentConfig:
     grabcut_iters: int = 5
 
 
+def nearest_point(o: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """The point [3] nearest to all lines o + s d (o, d [N, 3], d unit), least squares."""
+    A, b = np.zeros((3, 3)), np.zeros(3)
+    for oi, di in zip(o, d):
+        P = np.eye(3) - np.outer(di, di)
+        A += P
+        b += P @ oi
+    return np.linalg.solve(A, b)
+
+
 def look_at_point(R: np.ndarray, C: np.ndarray) -> np.ndarray:
     """The point [3] nearest every camera's optical axis (R [N, 3, 3] world-to-camera, C [N, 3])."""
-    A, b = np.zeros((3, 3)), np.zeros(3)
-    for d, o in zip(R[:, 2, :], C):
-        P = np.eye(3) - np.outer(d, d)
-        A += P
-        b += P @ o
-    return np.linalg.solve(A, b)
+    return nearest_point(C, R[:, 2, :])
 
 
 def ground_plane(points: np.ndarray, up: np.ndarray, centre: np.ndarray, scale: float,
@@ -102,11 +109,6 @@ def object_ball(points: np.ndarray | None, plane, centre: np.ndarray, dist: floa
     return float(np.clip(1.15 * np.percentile(r, 95), 0.1 * dist, 0.5 * dist))
 
 
-def _cv_K(K) -> np.ndarray:
-    fx, fy, cx, cy = (float(v) for v in K)
-    return np.array([[fx, 0, cx - 0.5], [0, fy, cy - 0.5], [0, 0, 1.0]])
-
-
 def _ncc_parts(img: np.ndarray, w: int):
     mu = cv2.blur(img, (w, w))
     var = cv2.blur(img * img, (w, w)) - mu * mu
@@ -127,7 +129,7 @@ def sweep_scores(i: int, grey: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.n
     whose point lies in the object's region, and over the others. ``points_out``: a list that
     gets the world points [M, 3] of the pixels matched best (NCC > 0.8) at a finite depth."""
     N, H, W = grey.shape
-    Ki = _cv_K(K[i])
+    Ki = cv_matrix(K[i])
     Ki_inv = np.linalg.inv(Ki)
     C = -R[i].T @ t[i]
     zc = float((R[i] @ centre + t[i])[2])
@@ -171,7 +173,7 @@ def sweep_scores(i: int, grey: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.n
             Rij = R[j] @ R[i].T
             tij = t[j] - Rij @ t[i]
             M = Rij if np.isinf(z) else Rij + np.outer(tij, n_h) / z
-            Hm = _cv_K(K[j]) @ M @ Ki_inv
+            Hm = cv_matrix(K[j]) @ M @ Ki_inv
             warped = cv2.warpPerspective(grey[j], Hm, (W, H), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                          borderMode=cv2.BORDER_CONSTANT, borderValue=0)
             valid = cv2.warpPerspective(ones, Hm, (W, H), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,

@@ -26,23 +26,13 @@ from ..config import torch_device
 from ..errors import InputError
 from ..formats import CAMERAS, Similarity, read_given_start, stage_cameras, write_init
 from ..priors.load import load_prior
+from ..segment import nearest_point
 from .contract import StageResult, cached, done_key, input_text, settings_hash
 from .observe import observations
 from .views import masks_at, silhouettes, spread
 
 NAME = "align"
 KEY_FIGURE = "best_iou"
-
-
-def _least_squares_point(o: np.ndarray, d: np.ndarray) -> np.ndarray:
-    """The point nearest to all lines o + s d [N, 3] (mask-centroid rays)."""
-    A = np.zeros((3, 3))
-    b = np.zeros(3)
-    for oi, di in zip(o, d):
-        P = np.eye(3) - np.outer(di, di)
-        A += P
-        b += P @ oi
-    return np.linalg.solve(A, b)
 
 
 def _carve(cams: dc.Camera, masks: np.ndarray, lo: np.ndarray, hi: np.ndarray, res: int, agree: float):
@@ -73,7 +63,7 @@ def visual_hull(cams: dc.Camera, masks: np.ndarray, res: int = 64, agree: float 
         ys, xs = np.nonzero(m)
         cent.append([xs.mean() + 0.5, ys.mean() + 0.5] if len(xs) else [W / 2, H / 2])
     o, d, _ = cams.rays(torch.tensor(cent, dtype=torch.float64)[:, None])
-    c0 = _least_squares_point(o[:, 0].numpy(), d[:, 0].numpy())
+    c0 = nearest_point(o[:, 0].numpy(), d[:, 0].numpy())  # of the mask-centroid rays
     dist = np.linalg.norm(cams.centers.numpy() - c0, axis=1).mean()
     half = 1.5 * dist * max(W, H) / (2 * float(cams.K[:, 0].mean()))  # 1.5 half fields of view
     pts, _ = _carve(cams, masks, c0 - half, c0 + half, 48, agree)

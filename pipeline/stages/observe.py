@@ -89,6 +89,7 @@ def mask_source(cfg, has_files: bool, colour: bool, views: int) -> str | None:
 def _estimate(cfg, workdir: Path, cams, progress) -> tuple[np.ndarray, dict]:
     """Masks from the posed frames (and COLMAP's points where SfM ran), their files and sheet."""
     from .align import up_direction
+    from .views import overlay
 
     frames = np.stack([read_frame(workdir, n) for n in cams.names])
     pts_file = workdir / "points3D.npy"
@@ -101,13 +102,7 @@ def _estimate(cfg, workdir: Path, cams, progress) -> tuple[np.ndarray, dict]:
     for n, m in zip(cams.names, masks):
         write_mask(out / f"{n}.png", m)
     picks = np.linspace(0, len(masks) - 1, min(6, len(masks))).round().astype(int)
-    sheet = []
-    for i in picks:
-        f = frames[i].copy()
-        f[masks[i]] = (0.5 * f[masks[i]] + np.array([0, 110, 0])).astype(np.uint8)
-        edge = cv2.morphologyEx(masks[i].astype(np.uint8), cv2.MORPH_GRADIENT, np.ones((3, 3), np.uint8)) > 0
-        f[edge] = (0, 255, 0)
-        sheet.append(f)
+    sheet = [overlay(frames[i], masks[i], None) for i in picks]
     cv2.imwrite(str(workdir / "observe" / "masks_estimated.png"), np.concatenate(sheet, 1))
     return masks, {"masks_source": "estimated", "ground_plane": info["ground_plane"] is not None,
                    "object_radius": round(info["radius"] / info["camera_distance"], 3)}
