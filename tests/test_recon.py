@@ -82,6 +82,18 @@ def test_end_to_end_report_and_rerun_skips(scene, tmp_path):
     assert all(v["skipped"] for v in rep2["stages"].values())
 
 
+def test_a_fit_that_never_beats_its_start_says_so(scene, tmp_path):
+    """keep_best falling back to step 0 means the mesh is the start shape: a warning, not silence."""
+    src, prior = scene
+    work = tmp_path / "work"
+    r = _cli(src, f"prior_dir={prior}", f"workdir={work}", *FAST, "optim.val_every=3", "optim.lr_sim=0.5")
+    assert r.returncode == 0, r.stderr[-2000:]
+    res = json.loads((work / "optim" / "result.json").read_text())
+    assert res["kept_iter"] == 0 and res["kept_val_iou"] > res["last_val_iou"] + 0.02
+    assert "never beat its start" in r.stderr
+    assert "never beat its start" in (work / "report.md").read_text()
+
+
 def test_alignment_finds_the_object(scene, tmp_path):
     """The visual hull's centre and size match the truth (given cameras share gt's world)."""
     src, prior = scene

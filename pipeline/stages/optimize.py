@@ -452,6 +452,10 @@ def _optimize(cfg, workdir: Path, key: str, progress) -> dict:
             and best["val_iou"] > last_iou + cfg.optim.keep_best_margin):
         _restore(best, code, sim, delta)  # the fit ran away from the masks: keep the best state
         kept = best["it"]
+        if kept == 0:  # a silent fallback to the start would read as a result: say it
+            notes.append(f"optimize: the fit never beat its start on the validation views (IoU {best['val_iou']:.3f} at the "
+                         f"start, {last_iou:.3f} at the end): the mesh is the start shape; look at the masks "
+                         f"(observe/) and the overlays before trusting it")
     with torch.no_grad():
         if prob.masks is not None:
             inter, union = view_overlaps(prob, code, sim, delta, range(prob.cams.B))
