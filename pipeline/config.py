@@ -179,12 +179,13 @@ class ReconConfig:
     # back-projected depth points (the sparse-depth baseline; needs depth and given cameras);
     # lin: a Lin et al.-style photometric mesh optimisation (the video baseline; ``lin``).
     method: str = "dist"
-    # torch threads. 1 by default: 2 made the demo's optimize 1.41x faster on an idle 2-core
-    # machine, but beside other jobs a run at 2 had not finished it after 35 min (1 thread:
-    # 192 s): spinning intra-op threads lose the cores they wait for. And the thread count
-    # changes the sums, so a run resumed with another count would not end where it would
-    # have. null: what a launcher leaves the job (OMP_NUM_THREADS), else every core.
-    threads: Optional[int] = 1
+    # torch threads. null (the default): what a launcher leaves this job (joblib's workers get
+    # OMP_NUM_THREADS = cores / jobs), else every core this process may use: 2 made the demo's
+    # optimize 1.41x faster on an idle 2-core machine. Beside other busy jobs set 1: spinning
+    # intra-op threads lose the cores they wait for (a run at 2 beside other jobs had not
+    # finished after 35 min; 1 thread: 192 s), which is why the tables and the tests run at 1.
+    # The thread count changes the sums' rounding: resume a run with the count it started with.
+    threads: Optional[int] = None
     # Where the tensors live: auto (CUDA when torch sees one, else the CPU), cpu, cuda, cuda:<n>.
     device: str = "auto"
     force: list[str] = field(default_factory=list)  # stages to rerun even when done, e.g. [optimize,export]

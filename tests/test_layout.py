@@ -93,3 +93,21 @@ def test_missing_mesh_folder_is_one_line_naming_it(tmp_path):
     lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
     assert r.returncode == 2 and len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
     assert str(ROOT / "no" / "such" / "folder") in lines[0] and "prior.source.meshes=[]" in lines[0]
+
+
+def test_threads_default_to_what_the_job_is_given(monkeypatch):
+    """threads: the setting, else a launcher's OMP_NUM_THREADS, else every core this process may use."""
+    import os
+
+    from omegaconf import OmegaConf
+
+    from pipeline.config import compose
+
+    cfg = OmegaConf.to_object(compose("recon", ["input=x", "workdir=w"]))
+    assert cfg.threads is None
+    monkeypatch.delenv("OMP_NUM_THREADS", raising=False)
+    assert cfg.torch_threads() == len(os.sched_getaffinity(0))
+    monkeypatch.setenv("OMP_NUM_THREADS", "3")
+    assert cfg.torch_threads() == 3
+    cfg.threads = 1
+    assert cfg.torch_threads() == 1

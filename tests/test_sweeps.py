@@ -47,3 +47,24 @@ def test_submitit_local_launcher_runs_the_sweep(scene, tmp_path):  # noqa: F811
     assert r.returncode == 0, r.stderr[-2000:]
     out = tmp_path / "outputs" / f"{src.name}-multirun"
     assert [_report(out / f"optim.iters={i}")["settings"]["optim"]["iters"] for i in (2, 3)] == [2, 3]
+
+
+def test_joblib_jobs_split_the_cores(scene, tmp_path):  # noqa: F811
+    """threads unset: each of n parallel jobs gets cores / n torch threads (joblib's workers'
+    OMP_NUM_THREADS), recorded in its run.json."""
+    import os
+
+    src, prior = scene
+    r = subprocess.run([str(BIN / "dist-recon"), str(src), f"prior_dir={prior}", "-m", "ingest.max_frames=4,5",
+                        "only=ingest", "hydra/launcher=joblib", "hydra.launcher.n_jobs=2"], cwd=tmp_path,
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    out = tmp_path / "outputs" / f"{src.name}-multirun"
+    want = max(1, len(os.sched_getaffinity(0)) // 2)
+    for cell in ("ingest.max_frames=4", "ingest.max_frames=5"):
+        assert json.loads((out / cell / "run.json").read_text())["torch_threads"] == want
+    one = subprocess.run([str(BIN / "dist-recon"), str(src), f"prior_dir={prior}", f"workdir={tmp_path / 'one'}",
+                          "only=ingest"], capture_output=True, text=True, timeout=300, env={
+                              k: v for k, v in os.environ.items() if k != "OMP_NUM_THREADS"})
+    assert one.returncode == 0, one.stderr[-2000:]
+    assert json.loads((tmp_path / "one" / "run.json").read_text())["torch_threads"] == len(os.sched_getaffinity(0))

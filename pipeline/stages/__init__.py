@@ -9,6 +9,8 @@ import time
 from pathlib import Path
 from typing import Callable
 
+import torch
+
 from ..errors import InputError
 from ..formats import write_run_log
 from . import align, evaluate, export, ingest, observe, optimize, poses
@@ -32,7 +34,8 @@ def reconstruct(cfg, progress_for: Callable[[str], Callable] | None = None) -> l
         workdir.mkdir(parents=True, exist_ok=True)
     except OSError as e:
         raise InputError(workdir, f"cannot be made ({e.strerror})") from None
-    log = {"started": time.strftime("%Y-%m-%dT%H:%M:%S"), "input": str(Path(cfg.input).resolve()), "stages": {}}
+    log = {"started": time.strftime("%Y-%m-%dT%H:%M:%S"), "input": str(Path(cfg.input).resolve()),
+           "torch_threads": torch.get_num_threads(), "stages": {}}
     write_run_log(workdir, log)  # first of all: the default work dir of another input is told apart by it
     results = []
     for stage in REGISTRY:
