@@ -25,7 +25,7 @@ whole shape down, away from the masks (translation gradient of the wrong sign, m
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field as dc_field
 
 import torch
 
@@ -68,6 +68,11 @@ class RenderStats:
     steps: int  # march iterations
     seconds: float  # wall time of the whole render
     hits: int
+    # Where the render's work went: part -> (queries, seconds). march: the no-grad trace;
+    # surface: the differentiable step at the hits (normals, refinement, gradient); misses:
+    # the silhouette values of rays that hit nothing; interior: the deepest-f samples of
+    # background hits. The graph's backward pass is not in here (it runs after render).
+    parts: dict = dc_field(default_factory=dict)
 
 
 @dataclass
@@ -110,6 +115,14 @@ def render(field, cams: Camera, cfg: TracerConfig | None = None, uv: torch.Tenso
         raise ValueError(f"gradient must be 'dist' or 'implicit', got {cfg.gradient!r}")
     res = trace(field, cams, cfg, uv, buffer=cfg.dist_buffer if cfg.gradient == "dist" else 0)
     queries = res.queries
+    parts = {"march": (res.queries, time.perf_counter() - start)}
+    lap = time.perf_counter()
+
+    def _part(name: str, n: int) -> None:
+        nonlocal lap
+        now = time.perf_counter()
+        parts[name] = (n, now - lap)
+        lap = now
     H, W = cams.size
     shape = (cams.B, H, W) if uv is None else (cams.B, uv.shape[1])
     want_grad = torch.is_grad_enabled()
@@ -130,6 +143,7 @@ def render(field, cams: Camera, cfg: TracerConfig | None = None, uv: torch.Tenso
         if h.numel() and (normals or want_grad or silhouette):
             th, g, f0, n = _hit_step(field, o[h], d[h], t0[h], res, h, cfg, want_grad, normals)
             queries += n
+            _part("surface", n)
             t = t.index_put((h,), th)
             nrm = nrm.index_put((h,), safe_normalize(g))
             min_sdf = min_sdf.index_put((h,), f0)
@@ -137,6 +151,7 @@ def render(field, cams: Camera, cfg: TracerConfig | None = None, uv: torch.Tenso
             t = t.index_put((h,), t0[h])
 
         m = (~hit).nonzero()[:, 0]
+        before = queries
         if m.numel():
             if silhouette and not want_grad:
                 # Without a graph the march's own value stands where the ray sampled its
@@ -160,12 +175,14 @@ def render(field, cams: Camera, cfg: TracerConfig | None = None, uv: torch.Tenso
             else:
                 min_sdf = min_sdf.index_put((m,), res.abs_min[m].to(dtype))
 
+        _part("misses", queries - before)
         sil = min_sdf  # min_abs_sdf keeps the surface values; the background hits' deepest f goes here
         if silhouette and background is not None and cfg.interior_samples > 0 and h.numel():
             bg = h[background.reshape(-1).to(hit.device)[h]]
             if bg.numel():
                 fd, n = _deepest_sdf(field, o[bg], d[bg], t[bg].detach(), cfg)
                 queries += n
+                _part("interior", n)
                 sil = min_sdf.index_put((bg,), torch.where(fd.detach() < min_sdf[bg].detach(), fd, min_sdf[bg]))
 
     if not want_grad:
@@ -182,7 +199,7 @@ def render(field, cams: Camera, cfg: TracerConfig | None = None, uv: torch.Tenso
         dist=t.reshape(shape),
         stats=None,
     )
-    out.stats = RenderStats(queries, res.queries, res.steps, time.perf_counter() - start, int(h.numel()))
+    out.stats = RenderStats(queries, res.queries, res.steps, time.perf_counter() - start, int(h.numel()), parts)
     return out
 
 

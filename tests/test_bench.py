@@ -61,9 +61,14 @@ def test_renderer_bench_rows_selects_rows_by_name_or_preset(tmp_path):
 def test_backward_bench_times_the_three_passes(tmp_path):
     out = _bench(tmp_path, "backward")
     rows = list(csv.DictReader(open(out / "backward.csv")))
-    assert [r["pass"] for r in rows] == ["forward (no graph)", "forward (graph)", "forward + backward"]
-    assert all(int(r["rays"]) == 4 * bench.RAYS_PER_VIEW and float(r["seconds_median"]) > 0 for r in rows)
+    passes, parts = rows[:3], {r["pass"].removeprefix("part: "): r for r in rows[3:]}
+    assert [r["pass"] for r in passes] == ["forward (no graph)", "forward (graph)", "forward + backward"]
+    assert all(int(r["rays"]) == 4 * bench.RAYS_PER_VIEW and float(r["seconds_median"]) > 0 for r in passes)
     assert float(rows[0]["vs_forward"]) == 1.0
+    # The breakdown: every query of the forward with its graph is in exactly one part.
+    assert {"march", "surface", "misses", "interior", "losses", "backward"} <= set(parts)
+    assert sum(int(r["queries"]) for r in parts.values()) == int(passes[1]["queries"])
+    assert all(float(r["seconds_median"]) >= 0 for r in parts.values())
 
 
 def test_meshing_bench_finds_the_sparse_mesh_identical_to_the_dense_one(tmp_path):

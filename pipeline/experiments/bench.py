@@ -330,13 +330,32 @@ def backward_rows(field, size: int, repeats: int, seed: int = 0) -> list[dict]:
             fn()
             times[k].append(time.perf_counter() - t0)
     out, _ = step(False)
+    graph_queries = step(True)[0].stats.queries  # misses take differentiable values: more queries
     base = statistics.median(times[kinds[0][0]])
     rows = []
     for k, _ in kinds:
         sec = statistics.median(times[k])
         rows.append({"pass": k, "size": size, "views": cams.B, "rays": int(pix.numel()), "hits": out.stats.hits,
-                     "queries": out.stats.queries, "seconds_median": round(sec, 4), "vs_forward": round(sec / base, 3)})
+                     "queries": out.stats.queries if k == kinds[0][0] else graph_queries, "seconds_median": round(sec, 4), "vs_forward": round(sec / base, 3)})
         say(f"  {k:<20} {sec:8.3f} s  {sec / base:.2f}x")
+    # Where forward + backward goes: the render's parts (RenderStats.parts), the losses, the
+    # backward pass; medians over ``repeats`` passes of their own.
+    split: dict[str, list] = {}
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out_g, loss = step(True)
+        t1 = time.perf_counter()
+        torch.autograd.grad(loss, params, allow_unused=True)
+        t2 = time.perf_counter()
+        for name, (q, sec) in out_g.stats.parts.items():
+            split.setdefault(name, []).append((q, sec))
+        split.setdefault("losses", []).append((0, t1 - t0 - out_g.stats.seconds))
+        split.setdefault("backward", []).append((0, t2 - t1))
+    for name, vals in split.items():
+        sec = statistics.median(v[1] for v in vals)
+        rows.append({"pass": f"part: {name}", "size": size, "views": cams.B, "rays": int(pix.numel()), "hits": out.stats.hits,
+                     "queries": vals[0][0], "seconds_median": round(sec, 4), "vs_forward": round(sec / base, 3)})
+        say(f"  part: {name:<14} {vals[0][0]:>9,} queries {sec:8.3f} s")
     return rows
 
 
@@ -347,7 +366,10 @@ def backward_main(args, field, scene: str) -> int:
                  f"views at {rows[0]['size']} px, {rows[0]['rays']:,} pixels (half near the mask outline), `fast` preset, "
                  f"implicit gradient, silhouette (`background=`) and depth losses, gradients to the code and a "
                  f"similarity. CPU threads: {torch.get_num_threads()}; seconds: medians, the passes interleaved. "
-                 f"`queries`: the forward's.\n",
+                 f"`queries`: each pass's forward. `part:` rows split forward + backward (medians of passes of their "
+                 f"own): the render's no-grad march, its differentiable step at the hits (surface), the "
+                 f"silhouette values of misses, the deepest-f samples of background hits (interior), the "
+                 f"losses, and the backward pass.\n",
                  [("pass", "pass"), ("queries", "queries"), ("seconds_median", "seconds"), ("vs_forward", "vs forward")])
     return 0
 
