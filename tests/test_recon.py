@@ -80,6 +80,12 @@ def test_end_to_end_report_and_rerun_skips(scene, tmp_path):
     assert r2.returncode == 0
     rep2 = json.loads((work / "report.json").read_text())
     assert all(v["skipped"] for v in rep2["stages"].values())
+    # A fit that ends elsewhere under the same settings (a removed checkpoint rerun) is meshed again.
+    res["code"][0] += 0.05
+    (work / "optim" / "result.json").write_text(json.dumps(res))
+    assert _cli(src, f"prior_dir={prior}", f"workdir={work}", *FAST).returncode == 0
+    ran = json.loads((work / "run.json").read_text())["stages"]
+    assert ran["export"]["ran"] and not ran["optimize"]["ran"]
 
 
 def test_a_fit_that_never_beats_its_start_says_so(scene, tmp_path):

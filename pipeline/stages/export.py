@@ -20,7 +20,7 @@ import dist_core as dc
 from ..config import torch_device
 from ..formats import read_frame, read_frame_index, read_mesh, read_result, stage_cameras, write_mesh
 from ..priors.load import decoder_mesh, load_prior
-from .contract import StageResult, cached, done_key, settings_hash
+from .contract import StageResult, cached, done_key, input_text, settings_hash
 from .lin import Raycaster
 from .observe import observations
 from .views import backdrop, overlay, silhouettes, spread
@@ -102,5 +102,8 @@ def run(cfg, workdir: Path, progress=None) -> StageResult:
     """Reads ``optim/result.json``, the (refined) cameras, ``observe/masks.npy`` and
     ``frames/``; writes ``mesh_canonical.ply``, ``mesh.ply`` and ``overlays/``."""
     workdir = Path(workdir)
-    key = settings_hash(cfg.export, cfg.prior_ref, done_key(workdir, "optimize"))
+    # The fit itself, not only optimize's settings: a rerun with the same settings (its
+    # checkpoint removed, another thread count) can end elsewhere, and the mesh must follow.
+    key = settings_hash(cfg.export, cfg.prior_ref, done_key(workdir, "optimize"),
+                        input_text(workdir, "optim/result.json", "optimize"))
     return cached(workdir, NAME, key, ["mesh.ply", "mesh_canonical.ply"], lambda: _export(cfg, workdir))
