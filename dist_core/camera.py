@@ -281,6 +281,10 @@ class Camera:
         return replace(self, R=dR @ self.R, t=(dR @ self.t[..., None])[..., 0] + delta[:, 3:])
 
 
+# Settings of a tracer config that are lengths in the field's units (``SimilarityField.bounded``).
+_LENGTHS = ("clamp", "threshold", "min_thickness", "coarse_threshold", "refine_max")
+
+
 class SimilarityField(Field):
     """A canonical field seen in the world through ``x_w = s R x_c + t``.
 
@@ -302,6 +306,14 @@ class SimilarityField(Field):
 
     def bounded(self, cfg, radius: float = 1.0):
         """``cfg`` (a MarchConfig or TracerConfig, same type back) bounded by the world image
-        of the canonical sphere."""
-        return replace(cfg, bound_radius=float(self.sim.scale.detach() * radius),
-                       bound_center=tuple(float(v) for v in self.sim.trans.detach()))
+        of the canonical sphere, with its lengths (step clamp, thresholds, thinnest part,
+        refined |f|) read as canonical units and scaled to the world's.
+
+        The settings are the canonical field's (DeepSDF's clamp 0.1 is where the prior stops
+        being a distance); world values are ``s`` times canonical ones. Unscaled, a world of
+        scale 3 (COLMAP's arbitrary units) stepped a third of the clamp and marched 24 queries
+        a ray, and one of scale 0.3 stepped three clamps, past where the field is a distance."""
+        s = float(self.sim.scale.detach())
+        lengths = {k: getattr(cfg, k) * s for k in _LENGTHS if hasattr(cfg, k)}
+        return replace(cfg, bound_radius=s * radius, bound_center=tuple(float(v) for v in self.sim.trans.detach()),
+                       **lengths)

@@ -77,9 +77,13 @@ _PRESETS: dict[str, MarchConfig] = {
     # Ours: coarse-to-fine from 16x (most rays' far steps are shared by 256 pixels), bf16
     # march where the CPU has it, float32 finish; chosen on the fitted chair decoder at 128 and
     # 256 px against (8, 4, 2, 1) and (32, ..., 1) schedules (README, "fast preset").
+    # 75 steps, not the paper's 50: on the demo's optimisation rays (float32 march, 8,192
+    # pixels) 50 left 46 grazing rays unfinished, counted as misses on the silhouette where
+    # the loss acts (3,253 hits against the converged reference's 3,275); 75 found all 3,275
+    # for 0.6% more queries.
     "fast": MarchConfig(
         dynamic=True, aggressive=1.5, c2f_scales=(16, 8, 4, 2, 1), c2f_steps=(4, 3, 3, 2),
-        march_dtype="auto", **_PAPER,
+        march_dtype="auto", **{**_PAPER, "max_steps": 75},
     ),
     # fast with a secant-aimed float32 finish (``_polish``): fewer queries and a smaller p99
     # against the reference, but the demo reconstruction's Chamfer x1000 was 0.960 with it

@@ -115,6 +115,28 @@ def test_trace_takes_march_settings_and_keeps_the_requested_buffer():
         bounded = sim.bounded(base)
         assert type(bounded) is type(base) and bounded.bound_center == pytest.approx((0.1, 0.0, 0.0))
         assert bounded.bound_radius == pytest.approx(math.exp(0.5))
+        # Lengths are canonical: the world's are s times them (DeepSDF's clamp stays 0.1 canonical).
+        for k in ("clamp", "threshold", "min_thickness", "coarse_threshold"):
+            assert getattr(bounded, k) == pytest.approx(getattr(base, k) * math.exp(0.5)), k
+        assert not hasattr(base, "refine_max") or bounded.refine_max == pytest.approx(base.refine_max * math.exp(0.5))
+
+
+@pytest.mark.parametrize("scale", [0.3, 3.0])
+def test_a_scaled_world_marches_like_the_canonical_one(scale):
+    """The same scene in a world s times larger (COLMAP's arbitrary units) takes the same
+    steps: the same hits, s times the depth, and nearly the same queries (only rounding
+    differs). Unscaled settings marched a scale-3 world with a third of the clamp."""
+    field, cams = A.chair(), front_camera((32, 40), B=2)
+    cfg = dc.TracerConfig.preset("dist", gradient="implicit")
+    ident = dc.SimilarityField(field, dc.Sim3(torch.zeros(1), torch.zeros(3), torch.zeros(3)))
+    canon = dc.render(ident, cams, ident.bounded(cfg), normals=False)
+    big = dc.SimilarityField(field, dc.Sim3(torch.tensor([math.log(scale)]), torch.zeros(3), torch.zeros(3)))
+    world_cams = dc.Camera(cams.K, cams.R, cams.t * scale, cams.size)
+    world = dc.render(big, world_cams, big.bounded(cfg), normals=False)
+    assert (world.hit != canon.hit).sum() <= 2
+    both = world.hit & canon.hit
+    torch.testing.assert_close(world.depth[both], scale * canon.depth[both], rtol=1e-4, atol=1e-4 * scale)
+    assert abs(world.stats.march_queries / canon.stats.march_queries - 1) < 0.01
 
 
 # ---- gradients --------------------------------------------------------------------------------
