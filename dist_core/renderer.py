@@ -115,8 +115,8 @@ def render(field, cams: Camera, cfg: TracerConfig | None = None, uv: torch.Tenso
         raise ValueError(f"gradient must be 'dist' or 'implicit', got {cfg.gradient!r}")
     res = trace(field, cams, cfg, uv, buffer=cfg.dist_buffer if cfg.gradient == "dist" else 0)
     queries = res.queries
-    parts = {"march": (res.queries, time.perf_counter() - start)}
     lap = time.perf_counter()
+    parts = {"march": (res.queries, lap - start)}
 
     def _part(name: str, n: int) -> None:
         nonlocal lap

@@ -330,14 +330,6 @@ def backward_rows(field, size: int, repeats: int, seed: int = 0) -> list[dict]:
             fn()
             times[k].append(time.perf_counter() - t0)
     out, _ = step(False)
-    graph_queries = step(True)[0].stats.queries  # misses take differentiable values: more queries
-    base = statistics.median(times[kinds[0][0]])
-    rows = []
-    for k, _ in kinds:
-        sec = statistics.median(times[k])
-        rows.append({"pass": k, "size": size, "views": cams.B, "rays": int(pix.numel()), "hits": out.stats.hits,
-                     "queries": out.stats.queries if k == kinds[0][0] else graph_queries, "seconds_median": round(sec, 4), "vs_forward": round(sec / base, 3)})
-        say(f"  {k:<20} {sec:8.3f} s  {sec / base:.2f}x")
     # Where forward + backward goes: the render's parts (RenderStats.parts), the losses, the
     # backward pass; medians over ``repeats`` passes of their own.
     split: dict[str, list] = {}
@@ -351,6 +343,14 @@ def backward_rows(field, size: int, repeats: int, seed: int = 0) -> list[dict]:
             split.setdefault(name, []).append((q, sec))
         split.setdefault("losses", []).append((0, t1 - t0 - out_g.stats.seconds))
         split.setdefault("backward", []).append((0, t2 - t1))
+    graph_queries = out_g.stats.queries  # misses take differentiable values: more queries
+    base = statistics.median(times[kinds[0][0]])
+    rows = []
+    for k, _ in kinds:
+        sec = statistics.median(times[k])
+        rows.append({"pass": k, "size": size, "views": cams.B, "rays": int(pix.numel()), "hits": out.stats.hits,
+                     "queries": out.stats.queries if k == kinds[0][0] else graph_queries, "seconds_median": round(sec, 4), "vs_forward": round(sec / base, 3)})
+        say(f"  {k:<20} {sec:8.3f} s  {sec / base:.2f}x")
     for name, vals in split.items():
         sec = statistics.median(v[1] for v in vals)
         rows.append({"pass": f"part: {name}", "size": size, "views": cams.B, "rays": int(pix.numel()), "hits": out.stats.hits,
