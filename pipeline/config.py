@@ -32,9 +32,10 @@ class TracerSection:
 
     preset: str = "fast"
     gradient: str = "implicit"
+    interior_samples: int = 32  # samples along a false hit's ray for its deepest f (silhouette loss)
 
     def build(self) -> dc.TracerConfig:
-        return dc.TracerConfig.preset(self.preset, gradient=self.gradient)
+        return dc.TracerConfig.preset(self.preset, gradient=self.gradient, interior_samples=self.interior_samples)
 
 
 @dataclass
@@ -80,7 +81,7 @@ class AlignConfig:
     views: int = 8
     image_side: int = 64
     hull_resolution: int = 64
-    tracer: TracerSection = field(default_factory=TracerSection)
+    resolution: int = 96  # marching cubes of the mean shape scoring the headings (IoU within 0.004 of a traced one)
 
 
 @dataclass
@@ -159,7 +160,6 @@ class ExportConfig:
     resolution: int = 128  # marching cubes grid over the canonical cube
     overlays: int = 6  # frames with the fit's silhouette drawn on them
     colour_views: int = 12  # frames the vertex colours are taken from; 0: no colours
-    tracer: TracerSection = field(default_factory=TracerSection)
 
 
 @dataclass
@@ -215,6 +215,7 @@ class ReconConfig:
             raise InputError("threads", f"must be at least 1 (or null: every core), got {self.threads}")
         for key, lo in (("ingest.stride", 1), ("ingest.max_frames", 0), ("ingest.max_side", 0), ("ingest.sfm_max_side", 0),
                         ("poses.min_frames", 1), ("align.headings", 1), ("align.views", 1), ("align.image_side", 8),
+                        ("align.resolution", 8),
                         ("optim.iters", 0), ("optim.views_per_step", 1), ("optim.rays_per_view", 0),
                         ("optim.image_side", 8), ("optim.ckpt_every", 1), ("optim.val_views", 1), ("optim.val_every", 1),
                         ("optim.preview_every", 1),
@@ -225,7 +226,7 @@ class ReconConfig:
             section, name = key.split(".")
             if getattr(getattr(self, section), name) < lo:
                 raise InputError(key, f"must be at least {lo}, got {getattr(getattr(self, section), name)}")
-        for key in ("align.tracer", "optim.tracer", "export.tracer"):
+        for key in ("optim.tracer",):
             t = getattr(getattr(self, key.split(".")[0]), "tracer")
             try:
                 t.build()

@@ -93,3 +93,32 @@ def test_sampled_pixels_render_as_in_the_whole_image():
     assert torch.equal(part.hit, full.hit.flatten(1)[0, pix])
     both = part.hit
     assert torch.allclose(part.depth[both], full.depth.flatten(1)[0, pix][both], atol=1e-4)
+
+
+def test_mesh_silhouettes_match_the_closed_form_ones_under_a_similarity():
+    """The heading search's silhouettes (a marching-cubes mesh ray cast through a
+    similarity's canonical frame) against the closed-form silhouettes of the same analytic
+    shape seen by the equivalent canonical cameras (x_cam = s R_w R x_c + R_w t + t_w, the
+    same image as x_cam / s). Smooth spheres, placed so that no rotation maps the shape to
+    itself: on a box chair the grid bevels every edge (IoU 0.92 at 60 px, legs 2 px wide)."""
+    from pipeline.stages.lin import Raycaster
+    from pipeline.stages.views import mesh_silhouettes
+
+    from helpers import truth
+
+    field = A.Union(A.Sphere(0.45, (0.1, 0.0, 0.0)), A.Sphere(0.25, (-0.35, 0.35, 0.2)),
+                    A.Sphere(0.15, (0.0, -0.3, -0.5)))
+    caster = Raycaster(*dc.marching_cubes(field, resolution=96))
+    s, R = 2.7, Rotation.from_euler("xyz", [10, 70, -5], degrees=True).as_matrix()
+    t = np.array([0.4, -1.2, 3.0])
+    centre = torch.tensor(t)
+    eyes = t + 6.0 * np.array([[0, 0.3, 1], [1, 0.5, 0], [-0.7, 0.2, -0.7]])
+    world = dc.Camera.look_at(eyes, centre.tolist(), [0, 1, 0], (80.0, 80.0, 40.0, 30.0), (60, 80),
+                              dtype=torch.float64)
+    got = mesh_silhouettes(caster, world, s, R, t)
+    canon = dc.Camera(world.K, world.R @ torch.tensor(R), (world.R @ centre + world.t) / s, world.size)
+    want = torch.isfinite(truth(field, canon)[0]).numpy()
+    assert want.sum() > 1000
+    assert dc.iou(got, want) > 0.995  # 0.9986: a few boundary pixels of the 96^3 facets
+    # Another similarity (1 / s, R^T, -t): the object is not where the rays look for it.
+    assert dc.iou(mesh_silhouettes(caster, world, 1 / s, R.T, -t), want) < 0.5

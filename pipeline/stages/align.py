@@ -8,7 +8,8 @@
 - up: the direction perpendicular to the cameras' image x axes (cameras are held level),
   signed by their mean up;
 - heading: ``cfg.align.headings`` rotations about up, each scored by the silhouette IoU of
-  the prior's mean shape (code 0) against the masks; the best is refined by
+  the prior's mean shape (code 0; its marching-cubes mesh at ``resolution``, ray cast at
+  ``image_side``) against the masks; the best is refined by
   ``refine_rounds`` halvings of the step and kept.
 Writes ``init.json`` with the similarity, the code and every hypothesis' score.
 """
@@ -25,11 +26,12 @@ import dist_core as dc
 from ..config import torch_device
 from ..errors import InputError
 from ..formats import CAMERAS, Similarity, read_given_start, stage_cameras, write_init
-from ..priors.load import load_prior
+from ..priors.load import decoder_mesh, load_prior
 from ..segment import nearest_point
 from .contract import StageResult, cached, done_key, input_text, settings_hash
 from .observe import observations
-from .views import masks_at, silhouettes, spread
+from .lin import Raycaster
+from .views import masks_at, mesh_silhouettes, spread
 
 NAME = "align"
 KEY_FIGURE = "best_iou"
@@ -138,21 +140,22 @@ def _align(cfg, workdir: Path) -> dict:
     dev = torch_device(cfg)
     prior = load_prior(cfg.prior_ref, dev)
     code = torch.zeros(prior.spec.code_size)
-    field = prior.bind(code.to(dev))
+    # Every hypothesis sees the same mean shape: mesh it once and ray cast the mesh (canonical
+    # frame, each hypothesis' rays mapped into it) instead of sphere tracing the decoder 22
+    # times (10.9 of the demo's 11.9 align seconds alone; the IoUs agree to the grid's facets).
+    caster = Raycaster(*decoder_mesh(prior, code, cfg.align.resolution))
     sel = spread(cams.B, cfg.align.views)
-    small = cams.to(dev, torch.float32)[torch.tensor(sel, device=dev)]
+    small = cams.to(dtype=torch.float64)[torch.tensor(sel)]
     small = small.scaled(cfg.align.image_side / max(small.size))
-    m = masks_at(masks[sel], small.size).to(dev)
-    rcfg = cfg.align.tracer.build()
+    m = masks_at(masks[sel], small.size).numpy()
     hyps = []
 
     def score(theta: float) -> dict:
         R = R_up @ dc.so3_exp(torch.tensor([0.0, theta, 0.0], dtype=torch.float64)).numpy()
         centre, scale = _normalisation(hull, voxel, R)
-        sim = dc.Sim3.from_matrix(scale, torch.tensor(R), torch.tensor(centre)).to(dev)
-        wf = dc.SimilarityField(field, sim)
+        iou = dc.iou(mesh_silhouettes(caster, small, scale, R, centre), m)
         hyps.append({"heading_deg": round(math.degrees(theta) % 360, 2), "heading_rad": theta, "R": R.tolist(),
-                     "t": centre.tolist(), "scale": scale, "iou": dc.iou(silhouettes(wf, small, wf.bounded(rcfg)), m)})
+                     "t": centre.tolist(), "scale": scale, "iou": iou})
         return hyps[-1]
 
     step = 2 * math.pi / cfg.align.headings

@@ -3,9 +3,9 @@
 Marching cubes of the prior at the fitted code over the canonical cube [-1, 1]^3 (or the
 fitted mesh itself, ``method=lin lin.variant=vertices``) -> ``mesh_canonical.ply``; the same mesh through the fitted similarity -> ``mesh.ply`` (world
 frame of ``cameras.json``), both with vertex colours from the frames that see each vertex
-(``export.colour_views`` of them); ``overlays/<frame>.png``: each frame with the rendered silhouette
-(green) and the observed mask's outline (red), seen by the refined cameras where optimize
-refined them.
+(``export.colour_views`` of them); ``overlays/<frame>.png``: each frame with the mesh's silhouette
+(green; the world mesh ray cast) and the observed mask's outline (red), seen by the refined
+cameras where optimize refined them.
 """
 from __future__ import annotations
 
@@ -23,23 +23,18 @@ from ..priors.load import decoder_mesh, load_prior
 from .contract import StageResult, cached, done_key, input_text, settings_hash
 from .lin import Raycaster
 from .observe import observations
-from .views import backdrop, overlay, silhouettes, spread
+from .views import backdrop, overlay, spread
 
 NAME = "export"
 KEY_FIGURE = "faces"
 
 
-def vertex_colours(world: np.ndarray, faces: np.ndarray, cams: dc.Camera, names: list[str], workdir: Path,
+def vertex_colours(world: np.ndarray, caster: Raycaster, cams: dc.Camera, names: list[str], workdir: Path,
                    views: int) -> np.ndarray:
-    """RGB uint8 [V, 3] of the world-frame mesh's vertices [V, 3]: the mean colour of the
-    frames (``views`` of them, spread over the sequence) in which a vertex is visible, by a ray
-    cast from the camera to the vertex that meets no other surface first; grey where none
-    sees it."""
-    import open3d as o3d
-    import open3d.core as o3c
-
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3c.Tensor(world.astype(np.float32)), o3c.Tensor(faces.astype(np.uint32)))
+    """RGB uint8 [V, 3] of the world-frame mesh's vertices [V, 3] (``caster`` holds that
+    mesh): the mean colour of the frames (``views`` of them, spread over the sequence) in
+    which a vertex is visible, by a ray cast from the camera to the vertex that meets no other
+    surface first; grey where none sees it."""
     H, W = cams.size
     total, seen = np.zeros((len(world), 3)), np.zeros(len(world))
     for i in spread(cams.B, views):
@@ -49,8 +44,7 @@ def vertex_colours(world: np.ndarray, faces: np.ndarray, cams: dc.Camera, names:
         centre = cam.centers[0].double().numpy()
         ray = world - centre
         dist = np.linalg.norm(ray, axis=1)
-        hit = scene.cast_rays(o3c.Tensor(np.concatenate([np.broadcast_to(centre, ray.shape), ray / dist[:, None]],
-                                                         1).astype(np.float32)))["t_hit"].numpy()
+        _, _, hit = caster.cast(np.broadcast_to(centre, ray.shape), ray / dist[:, None])
         # Float32 ray casting: a vertex's own surface is met within a few 1e-4 of its distance.
         visible = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H) \
             & (hit >= dist * (1 - 2e-3))
@@ -68,30 +62,28 @@ def vertex_colours(world: np.ndarray, faces: np.ndarray, cams: dc.Camera, names:
 def _export(cfg, workdir: Path) -> dict:
     fit = read_result(workdir)
     dev = torch_device(cfg)
-    dec, sim = load_prior(cfg.prior_ref, dev), fit.sim.sim3().to(dev)
+    sim = fit.sim.sim3().to(dev)
     if fit.doc.get("mesh"):  # method=lin's free vertices: the fitted mesh itself
         verts, faces = read_mesh(workdir / fit.doc["mesh"])
-    else:
-        verts, faces = decoder_mesh(dec, fit.code, cfg.export.resolution)  # as the prior's own report meshes
+    else:  # as the prior's own report meshes
+        verts, faces = decoder_mesh(load_prior(cfg.prior_ref, dev), fit.code, cfg.export.resolution)
     with torch.no_grad():
         world = sim.apply(torch.tensor(verts, dtype=torch.float32, device=dev)).cpu().numpy()
     cams, names = stage_cameras(workdir, refined=True, dtype=torch.float32)
+    caster = Raycaster(world, faces) if len(faces) else None
     colours = None
-    if read_frame_index(workdir).colour and cfg.export.colour_views and len(faces):
-        colours = vertex_colours(world, faces, cams, names, workdir, cfg.export.colour_views)
+    if read_frame_index(workdir).colour and cfg.export.colour_views and caster:
+        colours = vertex_colours(world, caster, cams, names, workdir, cfg.export.colour_views)
     write_mesh(workdir / "mesh_canonical.ply", verts, faces, colours)
     write_mesh(workdir / "mesh.ply", world, faces, colours)
     masks, _ = observations(workdir)
     sel = spread(cams.B, cfg.export.overlays)
-    wf = dc.SimilarityField(dec.bind(fit.code.to(dev)), sim)
-    rcfg = wf.bounded(cfg.export.tracer.build())
     (workdir / "overlays").mkdir(exist_ok=True)
-    caster = Raycaster(world, faces) if fit.doc.get("mesh") and len(faces) else None
+    # The overlays show the mesh the user gets, ray cast: the same silhouette as a sphere-traced
+    # frame of the decoder up to the 128^3 grid's facets, in milliseconds instead of a second a
+    # 320 px frame of the 6x192 decoder (5.6 of the demo's 8.8 export seconds).
     for i in sel:
-        if fit.doc.get("mesh"):
-            hit = (caster.pixels(cams[[int(i)]])[0] >= 0 if caster else np.zeros(cams.size, bool)).reshape(cams.size)
-        else:
-            hit = silhouettes(wf, cams[[int(i)]].to(dev), rcfg)[0].cpu().numpy()
+        hit = (caster.pixels(cams[[int(i)]])[0] >= 0 if caster else np.zeros(cams.size, bool)).reshape(cams.size)
         cv2.imwrite(str(workdir / "overlays" / f"{names[i]}.png"),
                     overlay(backdrop(workdir, names[i]), hit, None if masks is None else masks[i]))
     return {"vertices": int(len(verts)), "faces": int(len(faces)), "overlays": int(len(sel)),

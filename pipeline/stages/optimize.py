@@ -423,12 +423,14 @@ def _optimize(cfg, workdir: Path, key: str, progress) -> dict:
         best = ckpt["best"]
     for it in range(start_it, cfg.optim.iters):
         _set_lr(cfg, opt, it)
-        loss, terms, iou, _ = prob.loss(code, sim, *prob.sample(rng), delta=delta)
+        loss, terms, iou, step = prob.loss(code, sim, *prob.sample(rng), delta=delta)
         opt.zero_grad()
         loss.backward()
         opt.step()
+        # queries: the step's render (forward) field evaluations, exact on any machine
         rows.append({"iter": it, "loss": float(loss), **{k: float(v) for k, v in terms.items()}, "iou": round(iou, 4),
-                     "scale": float(sim.scale), "seconds": round(elapsed + time.perf_counter() - t0, 2)})
+                     "scale": float(sim.scale), "queries": step.stats.queries,
+                     "seconds": round(elapsed + time.perf_counter() - t0, 2)})
         if progress:
             progress(it + 1, cfg.optim.iters, f"loss {rows[-1]['loss']:.4f} IoU {rows[-1]['iou']:.3f}")
         if (it + 1) % cfg.optim.preview_every == 0 or it + 1 == cfg.optim.iters:

@@ -24,10 +24,15 @@ def masks_at(masks: np.ndarray, size: tuple[int, int]) -> torch.Tensor:
     return torch.nn.functional.interpolate(m, size=tuple(size), mode="area")[:, 0] > 0.5
 
 
-def silhouettes(field, cams: dc.Camera, cfg: dc.TracerConfig) -> torch.Tensor:
-    """The rendered silhouettes [B, H, W] bool (the march's hits; no gradient)."""
-    with torch.no_grad():
-        return dc.render(field, cams, cfg, silhouette=False, normals=False).hit
+def mesh_silhouettes(caster, cams: dc.Camera, scale: float, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Silhouettes [B, H, W] bool of the canonical mesh in ``caster`` (``lin.Raycaster``) placed
+    in the world by the similarity x_w = scale R x_c + t, seen by ``cams``: each pixel's world
+    ray mapped into the canonical frame (x_c = R^T (x_w - t) / scale; directions stay unit),
+    so one mesh serves every similarity."""
+    o, d, _ = cams.to(dtype=torch.float64).rays()
+    o, d = o.reshape(-1, 3).cpu().numpy(), d.reshape(-1, 3).cpu().numpy()
+    face, _, _ = caster.cast((o - t) @ R / scale, d @ R)
+    return (face >= 0).reshape(cams.B, *cams.size)
 
 
 def backdrop(workdir: Path, name: str) -> np.ndarray:
