@@ -55,3 +55,35 @@ def fit_curves(rows: list[dict], path: Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
+
+
+def overview(workdir: Path, path: Path, frames: int = 3, height: int = 240) -> None:
+    """A run's overlays (``frames`` of ``overlays/``, spread over them) beside a shaded view of
+    its ``mesh_canonical.ply``, one row of ``height`` pixels: the README's demo picture,
+    ``python -m pipeline.pictures outputs/demo docs/images/demo.png``."""
+    import cv2
+
+    from .formats import read_mesh
+
+    workdir = Path(workdir)
+    shots = sorted((workdir / "overlays").glob("*.png"))
+    if not shots:
+        raise FileNotFoundError(f"{workdir / 'overlays'}: no overlays (run dist-recon on it first)")
+    idx = np.unique(np.linspace(0, len(shots) - 1, frames).round().astype(int))
+    tiles = []
+    for i in idx:
+        img = cv2.imread(str(shots[i]))
+        img = cv2.resize(img, (round(img.shape[1] * height / img.shape[0]), height), interpolation=cv2.INTER_AREA)
+        cv2.putText(img, f"frame {int(shots[i].stem)}", (8, 22), cv2.FONT_HERSHEY_SIMPLEX, 0.6, (255, 255, 255), 2)
+        tiles.append(img)
+    mesh = (shade(*read_mesh(workdir / "mesh_canonical.ply"), size=height) * 255).astype(np.uint8)
+    tiles.append(cv2.cvtColor(mesh, cv2.COLOR_GRAY2BGR))
+    cv2.imwrite(str(path), np.concatenate(tiles, 1))
+
+
+if __name__ == "__main__":
+    import sys
+
+    if len(sys.argv) != 3:
+        sys.exit("usage: python -m pipeline.pictures WORKDIR OUT.png")
+    overview(Path(sys.argv[1]), Path(sys.argv[2]))

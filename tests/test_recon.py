@@ -70,6 +70,15 @@ def test_end_to_end_report_and_rerun_skips(scene, tmp_path):
     log = list(csv.DictReader(open(work / "optim" / "log.csv")))
     val = [float(r["val_iou"]) for r in log if r.get("val_iou")]
     assert val and res["last_val_iou"] == val[-1]
+    assert all(int(r["queries"]) > 0 for r in log)  # each step's render, machine-independent
+    import cv2
+
+    from pipeline.pictures import overview
+
+    overview(work, tmp_path / "overview.png", height=120)
+    shot = cv2.imread(str(next((work / "overlays").glob("*.png"))))
+    pic = cv2.imread(str(tmp_path / "overview.png"))
+    assert pic.shape == (120, round(shot.shape[1] * 120 / shot.shape[0]) + 120, 3)  # one overlay and the mesh
     if res["kept_iter"] == 6:  # the last state, unless a checkpoint (or the start) beat it by the margin
         assert res["kept_val_iou"] == val[-1] and max(val) <= val[-1] + 0.02 + 1e-9
     else:
