@@ -281,6 +281,23 @@ class Camera:
         return replace(self, R=dR @ self.R, t=(dR @ self.t[..., None])[..., 0] + delta[:, 3:])
 
 
+class _FixedSim3(Sim3):
+    """A similarity whose parameters no longer change (the march's detached copy): R and s
+    computed once, not at each of the ~75 field calls of a march."""
+
+    def __init__(self, log_scale, rot, trans):
+        super().__init__(log_scale, rot, trans)
+        self._R, self._s = so3_exp(rot), log_scale.exp()
+
+    @property
+    def R(self) -> torch.Tensor:
+        return self._R
+
+    @property
+    def scale(self) -> torch.Tensor:
+        return self._s
+
+
 # Settings of a tracer config that are lengths in the field's units (``SimilarityField.bounded``).
 _LENGTHS = ("clamp", "threshold", "min_thickness", "coarse_threshold", "refine_max")
 
@@ -301,8 +318,7 @@ class SimilarityField(Field):
 
     def for_marching(self, dtype):
         inner = marching(self.field, dtype)
-        frozen = Sim3(*(p.detach() for p in self.sim.parameters()))
-        return SimilarityField(inner, frozen)
+        return SimilarityField(inner, _FixedSim3(*(p.detach() for p in self.sim.parameters())))
 
     def bounded(self, cfg, radius: float = 1.0):
         """``cfg`` (a MarchConfig or TracerConfig, same type back) bounded by the world image

@@ -284,7 +284,7 @@ def fixed_shape(shape: Shape, scene: Path, work: Path) -> dict:
     from ..formats import read_json, read_mesh, read_similarity, write_json
     from ..priors import samples as sdf_samples
     from ..priors.config import EvalConfig
-    from ..priors.fit import reconstruct
+    from ..priors.fit import name_seed, reconstruct
     from ..priors.load import decoder_mesh, load_prior
 
     path, once = scene / "fixed_shape.json", work / "fixed_shapes" / f"{shape.category}-{shape.tag}.json"
@@ -298,7 +298,7 @@ def fixed_shape(shape: Shape, scene: Path, work: Path) -> dict:
     pos, neg = sdf_samples.load(sdf_samples.cached(shape.source, sdf_samples.SamplingConfig(n=100000, seed=1),
                                                    work / "sdf_samples"))
     cfg = EvalConfig(iters=400, samples_per_iter=4000)
-    code, _ = reconstruct(dec, pos, neg, cfg, seed=zlib.crc32(shape.name.encode()))
+    code, _ = reconstruct(dec, pos, neg, cfg, seed=name_seed(shape.name))
     v, f = decoder_mesh(dec, code, 128)
     gv, gf = read_mesh(scene / "gt" / "mesh_canonical.ply")
     cd = 1000 * dc.chamfer_meshes(v, f, gv, gf, n_points=30000, seed=0) if len(f) else None

@@ -40,7 +40,7 @@ from . import samples as sdf_samples
 from .config import EvalConfig, TrainApp
 from .load import decoder_mesh
 from .shapes.sources import missing_folders, resolve_sources
-from .fit import reconstruct
+from .fit import name_seed, reconstruct
 
 
 def render_seconds(dec: dc.Decoder, code: torch.Tensor, size: int = 128, repeats: int = 3) -> float:
@@ -111,7 +111,9 @@ def evaluate(prior: str | Path, cfg: EvalConfig | None = None, cache: str | Path
     for k, (role, shape) in enumerate(jobs):
         pos, neg = sdf_samples.load(sdf_samples.cached(shape, samp, cache))
         t0 = time.perf_counter()
-        code, _ = reconstruct(dec, pos, neg, cfg, clamp, seed=k)
+        # Seeded by the shape's name, not its place in the list: with job-index seeds a shape's
+        # figure moved by 0.8 to 2.2 when shapes were added before it.
+        code, _ = reconstruct(dec, pos, neg, cfg, clamp, seed=name_seed(shape.name))
         fit_seconds.append(time.perf_counter() - t0)
         gt_pts = _gt_points(shape, cfg)
         rec = decoder_mesh(dec, code, cfg.resolution)

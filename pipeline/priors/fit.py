@@ -5,6 +5,8 @@ one code fitted by Adam to samples of a shape's signed distance.
 """
 from __future__ import annotations
 
+import zlib
+
 import numpy as np
 import torch
 
@@ -33,6 +35,13 @@ def clamped_l1(pred: torch.Tensor, target: torch.Tensor, clamp: float) -> torch.
     preset's sit at ~0.16) and never move."""
     p = pred + (pred.clamp(-clamp, clamp) - pred).detach()
     return (p - target.clamp(-clamp, clamp)).abs().mean()
+
+
+def name_seed(name: str) -> int:
+    """A shape's own seed for its code fit (``reconstruct``), the same wherever the shape is in
+    a list: with job-index seeds a validation figure moved by 0.8 to 2.2 when shapes were
+    added before it."""
+    return zlib.crc32(name.encode())
 
 
 def reconstruct(dec: dc.Decoder, pos: np.ndarray, neg: np.ndarray, cfg: EvalConfig,
