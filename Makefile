@@ -5,7 +5,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: setup test test-all bench demo demo-nomask quality tables tables-quick sizes clean
+.PHONY: setup test test-all bench demo demo-nomask quality budget tables tables-quick sizes clean
 
 setup: $(STAMP)
 
@@ -46,6 +46,12 @@ demo-nomask: setup
 # The pipeline's quality table (README): pmo_ground scenes of held-out shapes, true cameras and COLMAP.
 quality: setup
 	$(PY) -m pipeline.experiments.quality --categories chair plane car --n 10 5 5 --out docs/quality
+
+# What accuracy costs in time in the fit (docs/reconstruction.md): the demo's Chamfer against
+# its steps and rays a view, two seeds a cell, every cell from the same align; resumable.
+budget: setup
+	$(PY) -m pipeline.experiments.budget examples/demo --grid 512x300 1024x150 1024x300 2048x100 2048x150 \
+		2048x200 2048x300 4096x150 --seeds 0 1 --out docs/budget
 
 # DIST's evaluation tables (docs/tables.md): resumable; the committed ones are docs/tables/.
 tables: setup

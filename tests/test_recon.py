@@ -404,3 +404,25 @@ def test_colmap_sees_larger_frames_than_the_fit_with_intrinsics_scaled_between_t
     np.testing.assert_allclose(cams["K"], [300.0, 300.0, 160.0, 120.0], rtol=0, atol=1e-9)
     r = _cli(scene, f"workdir={tmp_path / 'w2'}", "only=ingest", "ingest.sfm_max_side=320")
     assert r.returncode == 0 and not (tmp_path / "w2" / "frames_sfm").exists()  # no larger copy: frames/ serves
+
+
+def test_budget_runs_each_cell_from_one_align_and_resumes(scene, tmp_path):
+    """The accuracy-against-budget command: one align for every cell, a row per (rays, steps,
+    seed) with the run's exact query count, and a rerun that reads the cells back."""
+    from pipeline.experiments import budget
+
+    src, prior = scene
+    args = [str(src), "--grid", "64x3", "128x3", "--work", str(tmp_path / "w"), "--out", str(tmp_path / "b"), "--",
+            f"prior_dir={prior}", "align.headings=2", "align.refine_rounds=0", "optim.image_side=48", "optim.val_every=2",
+            "export.resolution=32", "ingest.max_frames=8", "evaluate.n_points=2000"]
+    budget.main(args)
+    rows = list(csv.DictReader(open(tmp_path / "b.csv")))
+    assert [(r["rays"], r["steps"]) for r in rows] == [("64", "3"), ("128", "3")]
+    q = [int(r["queries"]) for r in rows]
+    assert 0 < q[0] < q[1]  # twice the rays, more queries (the same start, the same steps)
+    inits = {(tmp_path / "w" / "runs" / f"r{r}-i3-s0" / "init.json").read_text() for r in (64, 128)}
+    assert len(inits) == 1 and (tmp_path / "b.png").exists()
+    stamp = (tmp_path / "w" / "runs" / "r64-i3-s0" / "report.json").stat().st_mtime_ns
+    budget.main(args)  # resumed: nothing runs again
+    assert (tmp_path / "w" / "runs" / "r64-i3-s0" / "report.json").stat().st_mtime_ns == stamp
+    assert list(csv.DictReader(open(tmp_path / "b.csv"))) == rows
