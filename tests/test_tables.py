@@ -191,3 +191,16 @@ def test_dist_tables_sparse_depth_runs_and_resumes(single, tmp_path):  # noqa: F
         jobs = {row["job"]: row for row in csv.DictReader(f)}
     assert set(jobs) == {"observation=depth", "observation=silhouette_depth"}  # named by what the sweep varies
     assert all(float(j["seconds"]) > 0 and float(j["chamfer_x1000"]) > 0 for j in jobs.values())
+
+
+def test_video_key_sees_what_the_runs_resolve_to():
+    """The video table's record key holds each method's composed settings and the priors'
+    weights: a default or config-group change the table passes no override for (the
+    photometric mode's code rate) makes the recorded rows stale."""
+    m = {"dist_photo": tables.VIDEO_METHODS["dist_photo"]}
+    r = tables.resolved_runs(tables.VIDEO_BASE, m, [], ["chair"])
+    assert r["runs"]["dist_photo"]["optim"]["lr_code"] == 0.001  # configs/observation/photometric.yaml
+    assert r["runs"]["dist_photo"]["optim"]["w_sil"] == 0.0 and len(r["priors"]["chair"]) == 12
+    other = tables.resolved_runs(tables.VIDEO_BASE, m, ["optim.lr_code=0.01", "hydra/launcher=joblib"], ["chair"])
+    assert other["runs"]["dist_photo"]["optim"]["lr_code"] == 0.01
+    assert tables.settings_key(r) != tables.settings_key(other)

@@ -192,6 +192,27 @@ def settings_key(*parts) -> str:
     return hashlib.sha1(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
 
+def resolved_runs(base: list[str], methods: dict[str, list[str]], overrides: list[str],
+                  categories: list[str]) -> dict:
+    """What a table's runs are, beyond the overrides it passes: each method's composed
+    ``dist-recon`` settings (defaults and config groups included) and each category's prior
+    weights, so that a changed default (``observation=photometric``'s code rate) or a
+    retrained prior makes the recorded rows stale instead of mixing with new ones."""
+    from omegaconf import OmegaConf
+
+    from ..config import compose
+    from ..priors.load import MODELS
+
+    plain = [o for o in overrides if not o.startswith(("hydra.", "hydra/", "-"))]
+    runs = {}
+    for m, ov in methods.items():
+        cfg = OmegaConf.to_container(compose("recon", ["input=x", *base, *ov, *plain]), resolve=False)
+        runs[m] = {k: v for k, v in cfg.items() if k not in ("input", "workdir", "prior")}
+    weights = {c: hashlib.sha1((MODELS / c / "ModelParameters" / "latest.pth").read_bytes()).hexdigest()[:12]
+               for c in categories if (MODELS / c / "ModelParameters" / "latest.pth").exists()}
+    return {"runs": runs, "priors": weights}
+
+
 def sparse_scene(shape: Shape, work: Path, levels: list[str], overrides: list[str], sim: list[str],
                  known: dict | None = None) -> list[dict]:
     have = (known or {}).get((shape.category, shape.name), [])
@@ -387,11 +408,12 @@ def camera_plot(rows: list[dict], path: Path) -> None:
 # -- video --------------------------------------------------------------------------------
 
 def single_run(scene: Path, workdir: Path, overrides: list[str], log: Path) -> Path:
-    """One ``dist-recon`` run into ``workdir`` unless it holds a report (a rerun resumes)."""
-    if not (workdir / "report.json").exists():
-        rc = _run([_bin("dist-recon"), str(scene), f"workdir={workdir}", *overrides], log)
-        if rc:
-            raise RuntimeError(f"dist-recon exited {rc} (see {log})")
+    """One ``dist-recon`` run into ``workdir``, always invoked: its stages skip what they
+    finished under the same settings (a rerun resumes in seconds) and redo what a changed
+    setting or default touches, which a report left from other settings would hide."""
+    rc = _run([_bin("dist-recon"), str(scene), f"workdir={workdir}", *overrides], log)
+    if rc:
+        raise RuntimeError(f"dist-recon exited {rc} (see {log})")
     return workdir
 
 
@@ -493,9 +515,10 @@ def run_video(a, overrides: list[str], cmd: str) -> list[str]:
     work = Path(a.work) / "video"
     methods = {m: VIDEO_METHODS[m] for m in (a.methods or VIDEO_METHODS)}
     colmap = a.colmap_methods if a.colmap_methods is not None else ["dist_mask"] if a.quick else list(methods)
-    key = settings_key(VIDEO_BASE, methods, overrides, a.sim)
-    known = recorded(Path(a.out), "video", key)
     cats = [c for c in (a.categories or VIDEO_CATEGORIES) if c in VIDEO_CATEGORIES]
+    key = settings_key(VIDEO_BASE, methods, overrides, a.sim,
+                       resolved_runs(VIDEO_BASE, methods, overrides, VIDEO_CATEGORIES))
+    known = recorded(Path(a.out), "video", key)
     per = [held_out(cat, 1 if a.quick else a.n, work, real=False) for cat in cats]
     jobs = [(s, work, methods, colmap, overrides, a.sim, known) for s in _interleaved(per)]
     ours = {(j[0].category, j[0].name) for j in jobs}
