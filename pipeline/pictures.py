@@ -50,17 +50,25 @@ def fit_curves(rows: list[dict], path: Path) -> None:
     axes[1].set(xlabel="step", ylabel="silhouette IoU")
     if iou or val:
         axes[1].legend(fontsize=7)
+    save_figure(fig, axes, path, dpi=100)
+
+
+def save_figure(fig, axes, path: Path, dpi: int) -> None:
+    """A matplotlib figure's last touches, the same for every plot of ours: a light grid on
+    each of ``axes``, a tight layout, written to ``path`` and closed."""
+    import matplotlib.pyplot as plt
+
     for ax in axes:
         ax.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
+    fig.savefig(path, dpi=dpi)
     plt.close(fig)
 
 
 def overview(workdir: Path, path: Path, frames: int = 3, height: int = 240) -> None:
     """A run's overlays (``frames`` of ``overlays/``, spread over them) beside a shaded view of
     its ``mesh_canonical.ply``, one row of ``height`` pixels: the README's demo picture,
-    ``python -m pipeline.pictures outputs/demo docs/images/demo.png``."""
+    ``python -m pipeline.experiments.overview outputs/demo docs/images/demo.png``."""
     import cv2
 
     from .formats import read_mesh
@@ -80,10 +88,3 @@ def overview(workdir: Path, path: Path, frames: int = 3, height: int = 240) -> N
     tiles.append(cv2.cvtColor(mesh, cv2.COLOR_GRAY2BGR))
     cv2.imwrite(str(path), np.concatenate(tiles, 1))
 
-
-if __name__ == "__main__":
-    import sys
-
-    if len(sys.argv) != 3:
-        sys.exit("usage: python -m pipeline.pictures WORKDIR OUT.png")
-    overview(Path(sys.argv[1]), Path(sys.argv[2]))

@@ -135,6 +135,7 @@ def test_vertex_colours_come_from_the_frames_that_see_each_vertex(tmp_path):
     import cv2
 
     from pipeline.stages.export import vertex_colours
+    from pipeline.stages.lin import Raycaster
 
     img = np.zeros((64, 64, 3), np.uint8)
     img[:, :32] = (0, 0, 255)  # BGR: the left half red
@@ -146,7 +147,7 @@ def test_vertex_colours_come_from_the_frames_that_see_each_vertex(tmp_path):
     verts = np.array(front + back)
     faces = np.array([[0, 1, 2], [0, 2, 3], [4, 5, 8], [5, 6, 8], [6, 7, 8], [7, 4, 8]])
     cams = dc.Camera(torch.tensor([[50.0, 50.0, 32.0, 32.0]]), torch.eye(3)[None], torch.zeros(1, 3), (64, 64))
-    rgb = vertex_colours(verts, faces, cams, ["a"], tmp_path, views=1)
+    rgb = vertex_colours(verts, Raycaster(verts, faces), cams, ["a"], tmp_path, views=1)
     left = verts[:, 0] < 0
     assert (rgb[:8][left[:8]] == [255, 0, 0]).all() and (rgb[:8][~left[:8]] == [0, 0, 255]).all()
     assert (rgb[8] == 128).all()  # hidden behind the small square

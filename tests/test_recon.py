@@ -73,9 +73,9 @@ def test_end_to_end_report_and_rerun_skips(scene, tmp_path):
     assert all(int(r["queries"]) > 0 for r in log)  # each step's render, machine-independent
     import cv2
 
-    from pipeline.pictures import overview
+    from pipeline.experiments.overview import main as overview
 
-    overview(work, tmp_path / "overview.png", height=120)
+    overview([str(work), str(tmp_path / "overview.png"), "--height", "120"])
     shot = cv2.imread(str(next((work / "overlays").glob("*.png"))))
     pic = cv2.imread(str(tmp_path / "overview.png"))
     assert pic.shape == (120, round(shot.shape[1] * 120 / shot.shape[0]) + 120, 3)  # one overlay and the mesh

@@ -22,6 +22,7 @@ import statistics
 import sys
 from pathlib import Path
 
+from ..pictures import save_figure
 from .common import fmt, run_logged, tool
 
 COLUMNS = ["rays", "steps", "seed", "chamfer_x1000", "mean_iou", "queries", "optimize_seconds"]
@@ -97,11 +98,7 @@ def figure(rows: list[dict], path: Path) -> None:
     axes[0].set(xlabel="optimisation queries (millions; labels: steps)", ylabel="Chamfer x1000 (dots: runs; o: mean)")
     axes[1].set(xlabel="optimize seconds (one thread)")
     axes[0].legend(fontsize=7)
-    for ax in axes:
-        ax.grid(alpha=0.3)
-    fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, axes, path, dpi=110)
 
 
 def main(argv: list[str] | None = None) -> None:
