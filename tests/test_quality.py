@@ -1,7 +1,7 @@
 """The quality table's arithmetic: medians, ratios, and a mode that did not run."""
 import pytest
 
-from pipeline.experiments.quality import shape_counts, table
+from pipeline.experiments.quality import real_table, shape_counts, table
 
 
 def _run(cat, mode, chamfer, seconds, used=40):
@@ -25,3 +25,16 @@ def test_shape_counts_one_for_all_or_one_each():
     assert shape_counts(["chair", "plane", "car"], [10, 5, 5]) == {"chair": 10, "plane": 5, "car": 5}
     with pytest.raises(ValueError, match="one per category"):
         shape_counts(["chair", "plane", "car"], [10, 5])
+
+
+def test_real_meshes_get_rows_of_their_own():
+    runs = [_run("chair", "true cameras", 0.4, 100), _run("chair", "true cameras", 0.8, 100)]
+    real = [dict(_run("chair", m, c, 150), shape=name, real=True, mean_iou=0.9)
+            for name, m, c in (("ikea_chairs/stefan", "true cameras", 1.5), ("ikea_chairs/stefan", "COLMAP", 3.0),
+                               ("chairs/ChairArms4", "true cameras", 6.0))]
+    rows = table(runs + real, {"chair": [0.2, 0.4], "chair (real)": [1.0, 1.0]}).splitlines()[2:]
+    assert rows[0].startswith("| chair | 2 | 0.300 | 0.600 | 2.00x |")
+    assert rows[1].startswith("| chair (real) | 2 | 1.000 | 3.750 | 3.75x | 3.000 | 0.80x |")
+    per = real_table(runs + real, {"ikea_chairs/stefan": 1.0, "chairs/ChairArms4": 2.0}).splitlines()[2:]
+    assert per == ["| ikea_chairs/stefan | 1.000 | 1.500 | 1.50x | 3.000 | 3.00x | 0.900 |",
+                   "| chairs/ChairArms4 | 2.000 | 6.000 | 3.00x | n/a | n/a | 0.900 |"]

@@ -17,7 +17,9 @@ import dist_core as dc
 from pipeline.priors import samples as sdf_samples, signs
 from pipeline.priors.samples import SamplingConfig
 from pipeline.priors.shapes import CATEGORIES, VARIANTS, list_meshes, load_shape, make
-from pipeline.priors.shapes.meshes import load_mesh, part_labels
+from pipeline.priors.config import MeshFolderConfig, SourceConfig
+from pipeline.priors.shapes.meshes import MeshError, augmented, load_mesh, part_labels
+from pipeline.priors.shapes.sources import resolve_sources
 from pipeline.priors.shapes.primitives import BUFFER, Cone, Cylinder, RoundCone, rotation
 from pipeline.priors.shapes.winding import inside, parity_odd, winding_numbers
 
@@ -118,6 +120,50 @@ def test_any_mesh_folder_is_a_source(tmp_path):
     for p in paths:
         s = load_shape(p, "box")
         assert s.sdf(np.zeros((1, 3)))[0] < 0 and s.sdf(np.ones((1, 3)))[0] > 0
+
+
+def test_augmented_copies_are_new_meshes_with_their_own_distances(tmp_path):
+    """A mirrored copy's SDF at mirrored points is the original's; a stretched copy is the
+    stretched box, normalised again, with its exact distances (not stretched ones)."""
+    box = trimesh.creation.box((1.0, 0.5, 0.25))
+    box.apply_translation((0.3, 0.0, 0.0))  # off-centre in x, so the mirror matters
+    wedge = trimesh.creation.cone(radius=0.2, height=0.4)
+    wedge.apply_translation((0.6, 0.1, 0.0))
+    trimesh.util.concatenate([box, wedge]).export(tmp_path / "thing.ply")
+    s = load_shape(tmp_path / "thing.ply", "thing")
+    m = augmented(s, mirror=True)
+    assert m.name == s.name + "~mirror" and m.normalisation["augment"] == "mirror"
+    pts = np.random.default_rng(0).uniform(-1, 1, (500, 3))
+    np.testing.assert_allclose(m.sdf(pts * [-1, 1, 1]), s.sdf(pts), atol=1e-5)
+    trimesh.creation.box((1.0, 0.5, 0.25)).export(tmp_path / "box.ply")
+    b = load_shape(tmp_path / "box.ply", "thing")
+    st = augmented(b, stretch=(1.0, 2.0, 1.0))
+    assert st.name == b.name + "~s1x2x1"
+    assert np.linalg.norm(st.verts, axis=1).max() == pytest.approx(1.0 / BUFFER, abs=1e-9)
+    ext = st.verts.max(0) - st.verts.min(0)
+    ext0 = b.verts.max(0) - b.verts.min(0)
+    assert ext[1] / ext[0] == pytest.approx(2 * ext0[1] / ext0[0], rel=1e-9)
+    # exact distance above the stretched box's top face: the gap, not the stretched gap
+    top = st.verts[:, 1].max()
+    q = np.array([[0.0, top + 0.05, 0.0]])
+    assert st.sdf(q)[0] == pytest.approx(0.05, abs=1e-5)
+    with pytest.raises(ValueError):
+        augmented(s, mirror=True, stretch=(1.0, 1.1, 1.0))
+
+
+def test_mesh_folder_augmentation_adds_copies_and_never_to_validation(tmp_path):
+    for i in range(3):
+        trimesh.creation.box((1, 1, 1 + 0.3 * i)).export(tmp_path / f"m{i}.ply")
+    src = SourceConfig(category="box", procedural=False, meshes=[MeshFolderConfig(
+        folder=str(tmp_path), validation=["m2"], repeat=2, mirror=True, stretch=[[1.0, 1.2, 1.0]])])
+    split = resolve_sources(src)
+    stem = tmp_path.name
+    assert [s.name for s in split.train] == [f"{stem}/m0", f"{stem}/m0~mirror", f"{stem}/m0~s1x1.2x1",
+                                             f"{stem}/m1", f"{stem}/m1~mirror", f"{stem}/m1~s1x1.2x1"]
+    assert split.repeats == [2] * 6 and [s.name for s in split.validation] == [f"{stem}/m2"]
+    src.meshes[0].stretch = [[1.0, 0.0, 1.0]]
+    with pytest.raises(MeshError, match="stretch"):
+        resolve_sources(src)
 
 
 # -- signs ------------------------------------------------------------------------------------

@@ -209,3 +209,31 @@ def test_mesh_repeat_draws_a_folder_more_often(tmp_path):
                    "prior.training.epochs=2", f"prior.source.meshes=[{{folder: {meshes}, validation: [box2], repeat: 3}}]"])
     assert train(cfg).epoch == 2
     assert dc.Decoder.load(tmp_path / "out").codes.shape == (4, 8)  # one code per shape, not per draw
+
+
+def test_warm_start_takes_the_weights_and_the_codes_of_shared_shapes(tmp_path, trained):
+    """``init_from``: the decoder starts as the base prior, each shape the base trained on starts
+    from its learned code (found by name, wherever it is in the new list), new shapes start
+    fresh; another architecture is refused; a run started so trains on."""
+    from pipeline.errors import InputError
+    from pipeline.priors.train import warm_start
+
+    root, _ = trained
+    base = dc.Decoder.load(root / "prior")  # trained on car-00000..00003
+    dec = dc.Decoder(base.spec)
+    emb = torch.nn.Embedding(3, base.code_size)
+    fresh = emb.weight.detach().clone()
+    assert warm_start(dec, emb, ["car-00003", "car-00009", "car-00001"], str(root / "prior")) == 2
+    for (k, x), (_, y) in zip(base.state_dict().items(), dec.state_dict().items()):
+        torch.testing.assert_close(x, y, msg=k)
+    torch.testing.assert_close(emb.weight[0], base.codes[3])
+    torch.testing.assert_close(emb.weight[2], base.codes[1])
+    torch.testing.assert_close(emb.weight[1], fresh[1])
+    small = dc.Decoder(dc.DecoderSpec(code_size=base.code_size, dims=(16, 16, 16, 16), latent_in=(2,)))
+    with pytest.raises(InputError, match="another architecture"):
+        warm_start(small, emb, ["car-00000"], str(root / "prior"))
+    with pytest.raises(InputError, match="no trained prior here"):
+        warm_start(dec, emb, ["car-00000"], str(tmp_path))
+    res = train(tiny(tmp_path / "warm", root / "cache", "prior.training.epochs=2", "prior.source.train_seeds=[2,6]",
+                     f"prior.training.init_from={root / 'prior'}"))
+    assert res.epoch == 2 and np.isfinite(res.losses).all()

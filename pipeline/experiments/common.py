@@ -6,6 +6,7 @@ import json
 import statistics
 import subprocess
 import sys
+from dataclasses import dataclass, field
 from pathlib import Path
 
 
@@ -43,3 +44,56 @@ def prior_figures(category: str) -> dict:
     return {"ceiling": {**c["test"]["per_shape"], **c.get("validation", {}).get("per_shape", {})},
             "mean_shape": {**c["mean shape"]["per_shape"], **c.get("mean shape (validation)", {}).get("per_shape", {})},
             "seconds": rep.get("fit_seconds_per_shape")}
+
+
+@dataclass
+class Shape:
+    """A held-out shape: ``name`` as the prior's report names it, and how dist-sim makes it."""
+
+    category: str
+    name: str
+    sim: list[str]
+    source: object = field(default=None, repr=False)  # the priors' shape object (SDF samples)
+
+    @property
+    def real(self) -> bool:
+        """A real mesh (a validation mesh file), not a procedural seed."""
+        return hasattr(self.source, "path")
+
+    @property
+    def tag(self) -> str:
+        return self.name.replace("/", "-")
+
+
+def held_out(category: str, n: int, work: Path, real: bool = True) -> list[Shape]:
+    """The first ``n`` test seeds of the prior ``models/<category>`` and, with ``real``, its
+    real validation meshes (written once, normalised as the prior saw them, to ``work``)."""
+    from omegaconf import OmegaConf
+
+    from ..priors.config import TrainApp, mesh_folder
+    from ..priors.load import MODELS
+    from ..priors.shapes import list_meshes, load_shape, make
+
+    app = OmegaConf.merge(OmegaConf.structured(TrainApp), OmegaConf.load(MODELS / category / "config.yaml"))
+    src = app.prior.source
+    lo, hi = src.test_seeds
+    out = [Shape(category, f"{category}-{s:05d}", [f"shape.category={category}", f"shape.seed={s}"],
+                 source=make(category, s)) for s in range(lo, hi)][:n]
+    if not real:
+        return out
+    for m in src.meshes:
+        folder = mesh_folder(m.folder)
+        if not folder.is_dir():
+            continue
+        for p in list_meshes(folder):
+            if p.stem not in set(m.validation):
+                continue
+            shape = load_shape(p, category, m.rotate_y_deg, m.long_axis_x)
+            path = work / "shapes" / f"{category}-{shape.name.replace('/', '-')}.ply"
+            if not path.exists():
+                from ..formats import write_mesh
+
+                path.parent.mkdir(parents=True, exist_ok=True)
+                write_mesh(path, *shape.mesh())
+            out.append(Shape(category, shape.name, [f"shape.mesh={path}", f"shape.category={category}"], shape))
+    return out

@@ -4,7 +4,9 @@
                                [--work outputs/quality] [-- dist-recon overrides ...]
 
 For each category, the first ``--n`` held-out seeds of its prior (``models/<cat>/config.yaml``,
-``source.test_seeds``: shapes the prior never saw) are simulated as ``--scene`` scenes
+``source.test_seeds``: shapes the prior never saw) and, with ``--real``, its real validation
+meshes (``source.meshes[].validation``: real CAD meshes it never trained on, normalised as it
+saw them) are simulated as ``--scene`` scenes
 (default ``pmo_ground``: Lin et al.'s 72-view orbits, textured, over photo backgrounds, on
 a textured ground plane; plain ``pmo`` gives COLMAP too little to register) and
 reconstructed twice by ``dist-recon``: with the true cameras given, and with the cameras
@@ -28,27 +30,28 @@ from omegaconf import OmegaConf
 
 from ..formats import read_report
 from ..priors.load import MODELS
-from .common import fmt as _f, median as _median, prior_figures, run_logged as _run, tool as _bin
+from .common import Shape, fmt as _f, held_out, median as _median, prior_figures, run_logged as _run, tool as _bin
 
 MODES = {"true cameras": "given", "COLMAP": "intrinsics"}  # mode -> the scene's cameras setting
 
 
-def _tag(category: str, seed: int, mode: str) -> str:
-    """A run's name: its scene and work folder under ``--work``."""
-    return f"{category}-{seed:05d}-{MODES[mode]}"
+def _tag(shape: Shape, mode: str) -> str:
+    """A run's name: its scene and work folder under ``--work`` (``chair-10000-given``,
+    ``ikea_chairs-stefan-given``)."""
+    return f"{shape.tag}-{MODES[mode]}"
 
 
-def one(category: str, seed: int, mode: str, work: Path, overrides: list[str], scene_name: str = "pmo_ground") -> dict:
+def one(shape: Shape, mode: str, work: Path, overrides: list[str], scene_name: str = "pmo_ground") -> dict:
     """Simulate (once) and reconstruct one scene; the figures of its report.json."""
-    tag = _tag(category, seed, mode)
+    tag, category = _tag(shape, mode), shape.category
     scene, run = work / "scenes" / tag, work / "runs" / tag
     done = run / "quality.json"
     if done.exists():
         return json.loads(done.read_text())
     if not (scene / "meta.json").exists():
         scene.parent.mkdir(parents=True, exist_ok=True)
-        rc = _run([_bin("dist-sim"), f"scene={scene_name}", f"out={scene}", f"shape.category={category}",
-                   f"shape.seed={seed}", f"scene.cameras={MODES[mode]}"], work / "scenes" / f"{tag}.log")
+        rc = _run([_bin("dist-sim"), f"scene={scene_name}", f"out={scene}", *shape.sim,
+                   f"scene.cameras={MODES[mode]}"], work / "scenes" / f"{tag}.log")
         if rc:
             return {"run": tag, "error": f"dist-sim exited {rc} (see {work / 'scenes' / f'{tag}.log'})"}
     run.mkdir(parents=True, exist_ok=True)
@@ -59,37 +62,65 @@ def one(category: str, seed: int, mode: str, work: Path, overrides: list[str], s
     if rc:
         return {"run": tag, "error": f"dist-recon exited {rc} (see {run / 'dist-recon.log'})", "seconds": seconds}
     rep = read_report(run)
-    res = {"run": tag, "category": category, "seed": seed, "mode": mode, "seconds": round(seconds, 1),
+    res = {"run": tag, "category": category, "shape": shape.name, "real": shape.real,
+           "mode": mode, "seconds": round(seconds, 1),
            "chamfer_x1000": rep["chamfer_x1000"], "camera_centre_rmse_relative": rep.get("camera_centre_rmse_relative"),
+           "mean_iou": rep["stages"]["optimize"].get("mean_iou"),
            "frames_used": rep["stages"]["poses"].get("frames_used"),
            "frames": rep["stages"]["ingest"].get("frames")}
     done.write_text(json.dumps(res, indent=1))
     return res
 
 
-def ceiling(category: str, seeds: list[int]) -> list[float]:
+def ceiling(category: str, names: list[str]) -> list[float]:
     """The prior's dense-sample reconstructions of these held-out shapes (its report.json)."""
     per = prior_figures(category)["ceiling"]
-    return [per[f"{category}-{s:05d}"] for s in seeds if f"{category}-{s:05d}" in per]
+    return [per[n] for n in names if n in per]
+
+
+def _group(r: dict) -> str:
+    """A result's table row: its category, apart for the real meshes."""
+    return r["category"] + (" (real)" if r.get("real") else "")
 
 
 def table(results: list[dict], ceilings: dict[str, list[float]]) -> str:
+    """The medians per row of ``ceilings`` (``chair``, ``chair (real)``, ...)."""
     f = _f
     ratio = lambda a, b: f"{a / b:.2f}x" if a and b else "n/a"  # noqa: E731
     lines = ["| category | shapes | ceiling (dense SDF) | true cameras | ratio to ceiling | COLMAP | "
              "ratio to true cameras | seconds per video (true / COLMAP) | COLMAP frames registered |",
              "|---" * 9 + "|"]
-    for cat, ceil in ceilings.items():
-        by = {m: [r for r in results if r.get("category") == cat and r.get("mode") == m] for m in MODES}
+    for group, ceil in ceilings.items():
+        by = {m: [r for r in results if "category" in r and _group(r) == group and r.get("mode") == m] for m in MODES}
         med = {m: _median([r["chamfer_x1000"] for r in by[m] if r.get("chamfer_x1000") is not None]) for m in MODES}
         sec = {m: _median([r["seconds"] for r in by[m]]) for m in MODES}
         c = _median(ceil)
         true, col = med["true cameras"], med["COLMAP"]
         reg = sum(r["frames_used"] for r in by["COLMAP"]), sum(r["frames"] for r in by["COLMAP"])
-        lines.append(f"| {cat} | {len(by['true cameras']) or len(by['COLMAP'])} | {f(c)} | {f(true)} | "
+        lines.append(f"| {group} | {len(by['true cameras']) or len(by['COLMAP'])} | {f(c)} | {f(true)} | "
                      f"{ratio(true, c)} | {f(col)} | {ratio(col, true)} | "
                      f"{f(sec['true cameras'], 0)} / {f(sec['COLMAP'], 0)} | "
                      f"{f'{reg[0]}/{reg[1]}' if by['COLMAP'] else 'n/a'} |")
+    return "\n".join(lines)
+
+
+def real_table(results: list[dict], ceiling_of: dict[str, float]) -> str:
+    """One row per real mesh: its ceiling (``ceiling_of``, by shape name), each mode's Chamfer
+    and the ratio to the ceiling (the targets: median ratio <= 1.3x, none above 3x)."""
+    f = _f
+    real = [r for r in results if r.get("real")]
+    if not real:
+        return ""
+    lines = ["| shape | ceiling (dense SDF) | true cameras | ratio | COLMAP | ratio | mean IoU (true) |",
+             "|---" * 7 + "|"]
+    for name in dict.fromkeys(r["shape"] for r in real):
+        by = {r["mode"]: r for r in real if r["shape"] == name}
+        ceil = ceiling_of.get(name)
+        cell = lambda m: by[m]["chamfer_x1000"] if m in by else None  # noqa: E731
+        rat = lambda v: f"{v / ceil:.2f}x" if v is not None and ceil else "n/a"  # noqa: E731
+        lines.append(f"| {name} | {f(ceil)} | {f(cell('true cameras'))} | {rat(cell('true cameras'))} | "
+                     f"{f(cell('COLMAP'))} | {rat(cell('COLMAP'))} | "
+                     f"{f(by.get('true cameras', {}).get('mean_iou'))} |")
     return "\n".join(lines)
 
 
@@ -109,6 +140,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--categories", nargs="+", default=["chair", "plane", "car"])
     ap.add_argument("--n", type=int, nargs="+", default=[5],
                     help="held-out shapes per category: one count for all, or one per --categories entry")
+    ap.add_argument("--real", action="store_true",
+                    help="also the prior's real validation meshes (a row of their own per category)")
     ap.add_argument("--modes", nargs="+", default=list(MODES), choices=list(MODES))
     ap.add_argument("--scene", default="pmo_ground", help="scene preset (configs/scene/)")
     ap.add_argument("--jobs", type=int, default=1, help="reconstructions run side by side")
@@ -121,17 +154,12 @@ def main(argv: list[str] | None = None) -> None:
     except ValueError as e:
         ap.error(str(e))
     work = Path(a.work)
-    ceilings, jobs = {}, []
-    for cat in a.categories:
-        cfg = OmegaConf.load(MODELS / cat / "config.yaml")
-        lo, hi = cfg.prior.source.test_seeds
-        seeds = list(range(lo, hi))[: counts[cat]]
-        ceilings[cat] = ceiling(cat, seeds)
-        jobs += [(cat, seed, mode) for seed in seeds for mode in a.modes]
+    shapes = {cat: held_out(cat, counts[cat], work, real=a.real) for cat in a.categories}
+    jobs = [(sh, mode) for cat in a.categories for sh in shapes[cat] for mode in a.modes]
     results = []
     with Bars(transient=False) as bars, ThreadPoolExecutor(max(1, a.jobs)) as pool:
         if a.report_only:  # shapes finished in every mode only, so the modes compare like with like
-            jobs = [j for j in jobs if all((work / "runs" / _tag(j[0], j[1], m) / "quality.json").exists() for m in a.modes)]
+            jobs = [j for j in jobs if all((work / "runs" / _tag(j[0], m) / "quality.json").exists() for m in a.modes)]
         futures = [pool.submit(one, *j, work, overrides, a.scene) for j in jobs]
         for fut in futures:  # in submission order, so the table's order does not depend on timing
             r = fut.result()
@@ -140,10 +168,16 @@ def main(argv: list[str] | None = None) -> None:
             say(f"{r['run']}: " + (r["error"] if "error" in r else
                 f"Chamfer x1000 {r['chamfer_x1000']:.3f}, {r['seconds']:.0f} s, "
                 f"{r['frames_used']}/{r['frames']} frames posed"))
-    if a.report_only:  # the ceiling over the same shapes as the runs
-        ran = {(r["category"], r["seed"]) for r in results if "category" in r}
-        ceilings = {c: ceiling(c, sorted(sd for cc, sd in ran if cc == c)) for c in ceilings}
+    # the ceiling over the shapes that ran, one row per category and source
+    ran = {j[0].name: j[0] for j in jobs}
+    ceilings: dict[str, list[float]] = {}
+    for sh in ran.values():
+        group = sh.category + (" (real)" if sh.real else "")
+        ceilings.setdefault(group, []).extend(ceiling(sh.category, [sh.name]))
+    ceiling_of = {n: prior_figures(sh.category)["ceiling"].get(n) for n, sh in ran.items() if sh.real}
     md = table(results, ceilings)
+    if (per := real_table(results, ceiling_of)):
+        md += "\n\nReal validation meshes, one by one:\n\n" + per
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     cmd = "python -m pipeline.experiments.quality " + " ".join(argv)

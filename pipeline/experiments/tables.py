@@ -54,11 +54,10 @@ import sys
 import time
 import zlib
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field
 from pathlib import Path
 
 from ..stages.contract import done_summary
-from .common import fmt as _f, median as _median, prior_figures, run_logged as _run, tool as _bin
+from .common import Shape, fmt as _f, held_out, median as _median, prior_figures, run_logged as _run, tool as _bin
 
 NAMES = ("sparse_depth", "camera", "renderer", "video")
 LEVELS, QUICK_LEVELS = ["dense", "50%", "10%", "100", "50", "20"], ["dense", "100", "20"]
@@ -88,54 +87,6 @@ VIDEO_COLUMNS = ["category", "shape", "method", "cameras", "chamfer_x1000", "cha
 SPARSE_COLUMNS = ["category", "shape", "method", "level", "chamfer_x1000", "seconds"]
 CAMERA_COLUMNS = ["category", "shape", "observation", "noise_deg", "rot_err_before", "rot_err_after",
                   "trans_err_before", "trans_err_after", "seconds"]
-
-
-@dataclass
-class Shape:
-    """A held-out shape: ``name`` as the prior's report names it, and how dist-sim makes it."""
-
-    category: str
-    name: str
-    sim: list[str]
-    source: object = field(default=None, repr=False)  # the priors' shape object (SDF samples)
-
-    @property
-    def tag(self) -> str:
-        return self.name.replace("/", "-")
-
-
-def held_out(category: str, n: int, work: Path, real: bool = True) -> list[Shape]:
-    """The first ``n`` test seeds of the prior ``models/<category>`` and, with ``real``, its
-    real validation meshes (written once, normalised as the prior saw them, to ``work``)."""
-    from omegaconf import OmegaConf
-
-    from ..priors.config import TrainApp, mesh_folder
-    from ..priors.load import MODELS
-    from ..priors.shapes import list_meshes, load_shape, make
-
-    app = OmegaConf.merge(OmegaConf.structured(TrainApp), OmegaConf.load(MODELS / category / "config.yaml"))
-    src = app.prior.source
-    lo, hi = src.test_seeds
-    out = [Shape(category, f"{category}-{s:05d}", [f"shape.category={category}", f"shape.seed={s}"],
-                 source=make(category, s)) for s in range(lo, hi)][:n]
-    if not real:
-        return out
-    for m in src.meshes:
-        folder = mesh_folder(m.folder)
-        if not folder.is_dir():
-            continue
-        for p in list_meshes(folder):
-            if p.stem not in set(m.validation):
-                continue
-            shape = load_shape(p, category, m.rotate_y_deg, m.long_axis_x)
-            path = work / "shapes" / f"{category}-{shape.name.replace('/', '-')}.ply"
-            if not path.exists():
-                from ..formats import write_mesh
-
-                path.parent.mkdir(parents=True, exist_ok=True)
-                write_mesh(path, *shape.mesh())
-            out.append(Shape(category, shape.name, [f"shape.mesh={path}", f"shape.category={category}"], shape))
-    return out
 
 
 def simulate(shape: Shape, scene: Path, preset: str, extra: list[str], log: Path) -> None:

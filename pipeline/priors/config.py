@@ -25,7 +25,10 @@ class MeshFolderConfig:
     rotate_y_deg: float = 0.0  # turns the folder's front to +z
     long_axis_x: bool = False  # turn meshes whose z extent exceeds x by 90 degrees (tables)
     validation: list[str] = field(default_factory=list)  # file stems held out of training
-    repeat: int = 1  # times each of its training meshes is drawn per epoch (a few real among many)
+    repeat: int = 1  # times each of its training meshes (and each copy) is drawn per epoch
+    # Augmented copies of each training mesh, each a training shape with its own code:
+    mirror: bool = False  # the mesh mirrored about x = 0 (the left-right plane of chairs and tables)
+    stretch: list[list[float]] = field(default_factory=list)  # per copy [sx, sy, sz] scale factors
 
 
 @dataclass
@@ -84,6 +87,10 @@ class TrainingConfig:
     seed: int = 0
     threads: Optional[int] = None  # torch threads; null: torch's default
     max_minutes: Optional[float] = None  # stop after this much training (checkpointed)
+    # Warm start: a trained prior of the same architecture (a dist-train output) whose decoder
+    # weights start this run, and whose codes start the training shapes it shares by name
+    # (the others start as usual). A relative path is read from the repository root.
+    init_from: Optional[str] = None
 
 
 @dataclass

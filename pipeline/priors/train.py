@@ -113,6 +113,32 @@ def _save(out: Path, dec: dc.Decoder, codes: torch.Tensor, opt, epoch: int, seco
             (out / sub / f"{e}.pth").unlink()
 
 
+def warm_start(dec: dc.Decoder, emb: torch.nn.Embedding, names: list[str], prior: str) -> int:
+    """Start ``dec`` from the prior in ``prior`` and each code of ``emb`` [len(names), L] whose
+    shape (by name) that prior trained on from its learned code; the number of codes copied.
+    A prior of another architecture is an InputError."""
+    from ..errors import InputError
+    from .config import mesh_folder
+
+    root = mesh_folder(prior)  # the same path rule as mesh folders: relative from the repository
+    if not (root / "specs.json").is_file():
+        raise InputError(root, "no trained prior here (specs.json missing) for prior.training.init_from")
+    base = dc.Decoder.load(root)
+    if base.spec != dec.spec:
+        raise InputError(root, f"prior.training.init_from: another architecture ({list(base.spec.dims)}, code "
+                               f"{base.spec.code_size}) than this run's ({list(dec.spec.dims)}, code {dec.spec.code_size})")
+    dec.load_state_dict(base.state_dict())
+    base_names = json.loads((root / "split.json").read_text())["train"]
+    where = {n: i for i, n in enumerate(base_names)}
+    copied = 0
+    with torch.no_grad():
+        for i, n in enumerate(names):
+            if n in where:
+                emb.weight[i] = base.codes[where[n]].to(emb.weight)
+                copied += 1
+    return copied
+
+
 @dataclass
 class TrainResult:
     out: Path
@@ -177,6 +203,8 @@ def train(cfg: DictConfig | TrainApp, progress: Progress | None = None) -> Train
             shutil.rmtree(out / stale, ignore_errors=True)
         (out / "log.csv").unlink(missing_ok=True)
         (out / "specs.json").unlink(missing_ok=True)
+        if t.init_from:
+            warm_start(dec, emb, names, t.init_from)
     (out / "specs.json").write_text(json.dumps({**_specs_extras(p), **spec.to_specs()}, indent=2))
     (out / "split.json").write_text(json.dumps({
         "category": p.source.category, "train": names,

@@ -195,3 +195,25 @@ def load_shape(path: str | Path, category: str, rotate_y_deg: float = 0.0,
         normalisation={"centre_rotated": centre.tolist(), "scale": scale,
                        "rotate_y_deg": float(rotate_y_deg)},
     )
+
+
+def augmented(shape: MeshShape, mirror: bool = False,
+              stretch: tuple[float, float, float] = (1.0, 1.0, 1.0)) -> MeshShape:
+    """A copy of a canonical mesh, mirrored about x = 0 and / or scaled per axis, then
+    normalised again; named ``<folder>/<stem>~mirror`` or ``~s<sx>x<sy>x<sz>``.
+
+    The copy is a new mesh, not new samples of the old one: its signed distances are computed
+    again (a stretched SDF is not the SDF of the stretched shape). Mirroring reverses the faces
+    so that they still face outwards."""
+    if mirror and tuple(stretch) != (1.0, 1.0, 1.0):
+        raise ValueError("augmented: one change a copy (mirror or stretch)")
+    factors = np.array([-1.0, 1.0, 1.0]) if mirror else np.asarray(stretch, np.float64)
+    v = shape.verts * factors
+    faces = shape.faces[:, ::-1].copy() if np.prod(factors) < 0 else shape.faces
+    centre, scale = normalisation(v)
+    tag = "mirror" if mirror else "s" + "x".join(f"{f:g}" for f in stretch)
+    return MeshShape(
+        name=f"{shape.name}~{tag}", category=shape.category, path=shape.path,
+        verts=scale * (v - centre), faces=faces, labels=shape.labels,
+        normalisation={**shape.normalisation, "augment": tag, "augment_centre": centre.tolist(),
+                       "augment_scale": scale})

@@ -4,7 +4,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from ..config import SourceConfig, mesh_folder
-from .meshes import MeshError, list_meshes, load_shape
+from .meshes import MeshError, augmented, list_meshes, load_shape
 from .procedural import make
 
 
@@ -47,11 +47,17 @@ def resolve_sources(src: SourceConfig, with_meshes: bool = True) -> Split:
                 shape = load_shape(p, src.category, m.rotate_y_deg, m.long_axis_x)
                 if p.stem in held:
                     val.append(shape)
-                else:
-                    train.append(shape)
-                    repeats.append(m.repeat)
+                    continue
+                copies = [shape]
+                if m.mirror:
+                    copies.append(augmented(shape, mirror=True))
+                copies += [augmented(shape, stretch=tuple(st)) for st in m.stretch]
+                train += copies
+                repeats += [m.repeat] * len(copies)
     if not train:
         raise MeshError("no training shapes: enable prior.source.procedural or add prior.source.meshes")
+    if any(len(st) != 3 or min(st) <= 0 for m in src.meshes for st in m.stretch):
+        raise MeshError("prior.source.meshes[].stretch entries must be three positive factors [sx, sy, sz]")
     if any(r < 1 for r in repeats):
         raise MeshError("prior.source.meshes[].repeat must be >= 1")
     return Split(train, val, test, repeats)
