@@ -70,7 +70,8 @@ sizes: setup
 		dims=$$(printf "$$w,%.0s" $$(seq $$n)); dims="[$${dims%,}]"; \
 		$(VENV)/bin/dist-train prior=chair out=runs/sizes/chair-$$shape "prior.decoder.dims=$$dims" \
 			prior.decoder.code_size=$$code "prior.decoder.latent_in=[$$((n / 2))]" "prior.source.train_seeds=[0,40]" \
-			"prior.source.meshes=[]" prior.training.epochs=150 prior.training.lr_halve_every=50 \
+			"prior.source.meshes=[]" prior.training.init_from=null prior.training.lr_decoder=5e-4 \
+			prior.training.epochs=150 prior.training.lr_halve_every=50 \
 			prior.training.threads=1 prior.eval.n_test=10 prior.eval.n_train=5 prior.eval.iters=400 \
 			prior.eval.samples_per_iter=2000 || exit 1; \
 		$(PY) -m pipeline.priors.evaluate --prior runs/sizes/chair-$$shape --threads 1 || exit 1; \

@@ -237,3 +237,8 @@ def test_warm_start_takes_the_weights_and_the_codes_of_shared_shapes(tmp_path, t
     res = train(tiny(tmp_path / "warm", root / "cache", "prior.training.epochs=2", "prior.source.train_seeds=[2,6]",
                      f"prior.training.init_from={root / 'prior'}"))
     assert res.epoch == 2 and np.isfinite(res.losses).all()
+    # Starting over into the prior it starts from would delete that prior first: refused.
+    with pytest.raises(InputError, match="own output folder"):
+        train(tiny(tmp_path / "warm", root / "cache", "prior.training.epochs=2", "resume=false",
+                   f"prior.training.init_from={tmp_path / 'warm'}"))
+    assert (tmp_path / "warm" / "ModelParameters" / "latest.pth").exists()

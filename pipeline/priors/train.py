@@ -113,6 +113,12 @@ def _save(out: Path, dec: dc.Decoder, codes: torch.Tensor, opt, epoch: int, seco
             (out / sub / f"{e}.pth").unlink()
 
 
+def _same_dir(prior: str, out: Path) -> bool:
+    from .config import mesh_folder
+
+    return mesh_folder(prior).resolve() == out.resolve()
+
+
 def warm_start(dec: dc.Decoder, emb: torch.nn.Embedding, names: list[str], prior: str) -> int:
     """Start ``dec`` from the prior in ``prior`` and each code of ``emb`` [len(names), L] whose
     shape (by name) that prior trained on from its learned code; the number of codes copied.
@@ -199,6 +205,10 @@ def train(cfg: DictConfig | TrainApp, progress: Progress | None = None) -> Train
         opt.load_state_dict(state["optimizer_state_dict"])
         start, seconds = int(state["epoch"]), float(state["train_seconds"])
     else:
+        if t.init_from and _same_dir(t.init_from, out):  # starting over would delete the start
+            from ..errors import InputError
+
+            raise InputError(out, "prior.training.init_from is this run's own output folder; train into another out")
         for stale in ("ModelParameters", "LatentCodes", "OptimizerParameters"):
             shutil.rmtree(out / stale, ignore_errors=True)
         (out / "log.csv").unlink(missing_ok=True)
