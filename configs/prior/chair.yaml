@@ -9,10 +9,6 @@ source:
     - folder: ../shared/data/shapes/chairs   # open CAD chairs (../shared/data/README.md)
       rotate_y_deg: -90                      # their backrests face -x; ours face -z
       validation: [ChairArms4, ChairArms9, ChairNoArms3, ChairNoArms15]
-      repeat: 3                              # 41 real among 200 procedural: drawn 3x per epoch
-    - folder: ../shared/data/shapes/ikea_chairs   # IKEA's CAD chairs and stools, backrests at -z
-      validation: [jokkmokk, leifarne, norraker, stefan, skogsta]
-      repeat: 3
 decoder:                       # sized from the README's accuracy/time table
   code_size: 64
   dims: [192, 192, 192, 192, 192, 192]

@@ -9,11 +9,7 @@ source:
     - folder: ../shared/data/shapes/tables
       long_axis_x: true                      # tables have no front: long side along x
       validation: [Table1, Table11]
-      repeat: 5                              # 17 real among 200 procedural: drawn 5x per epoch
-    - folder: ../shared/data/shapes/ikea_tables   # IKEA's CAD tables
-      long_axis_x: true
-      validation: [jokkmokk, gladom, tommaryd]
-      repeat: 5
+      repeat: 5                              # 6 real among 200 procedural: drawn 5x per epoch
 decoder:                       # README: 6x256 against 6x192 and 8x256 on tables
   code_size: 64
   dims: [256, 256, 256, 256, 256, 256]

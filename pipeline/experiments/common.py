@@ -78,7 +78,7 @@ def held_out(category: str, n: int, work: Path, real: bool = True) -> list[Shape
     src = app.prior.source
     lo, hi = src.test_seeds
     out = [Shape(category, f"{category}-{s:05d}", [f"shape.category={category}", f"shape.seed={s}"],
-                 source=make(category, s)) for s in range(lo, hi)][:n]
+                 source=make(category, s)) for s in range(lo, hi)[:n]]
     if not real:
         return out
     for m in src.meshes:

@@ -26,10 +26,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
-from omegaconf import OmegaConf
-
 from ..formats import read_report
-from ..priors.load import MODELS
 from .common import Shape, fmt as _f, held_out, median as _median, prior_figures, run_logged as _run, tool as _bin
 
 MODES = {"true cameras": "given", "COLMAP": "intrinsics"}  # mode -> the scene's cameras setting
@@ -72,15 +69,9 @@ def one(shape: Shape, mode: str, work: Path, overrides: list[str], scene_name: s
     return res
 
 
-def ceiling(category: str, names: list[str]) -> list[float]:
-    """The prior's dense-sample reconstructions of these held-out shapes (its report.json)."""
-    per = prior_figures(category)["ceiling"]
-    return [per[n] for n in names if n in per]
-
-
-def _group(r: dict) -> str:
-    """A result's table row: its category, apart for the real meshes."""
-    return r["category"] + (" (real)" if r.get("real") else "")
+def _group(category: str, real: bool) -> str:
+    """A shape's table row: its category, apart for the real meshes."""
+    return category + (" (real)" if real else "")
 
 
 def table(results: list[dict], ceilings: dict[str, list[float]]) -> str:
@@ -91,7 +82,7 @@ def table(results: list[dict], ceilings: dict[str, list[float]]) -> str:
              "ratio to true cameras | seconds per video (true / COLMAP) | COLMAP frames registered |",
              "|---" * 9 + "|"]
     for group, ceil in ceilings.items():
-        by = {m: [r for r in results if "category" in r and _group(r) == group and r.get("mode") == m] for m in MODES}
+        by = {m: [r for r in results if "category" in r and _group(r["category"], r.get("real", False)) == group and r.get("mode") == m] for m in MODES}
         med = {m: _median([r["chamfer_x1000"] for r in by[m] if r.get("chamfer_x1000") is not None]) for m in MODES}
         sec = {m: _median([r["seconds"] for r in by[m]]) for m in MODES}
         c = _median(ceil)
@@ -168,13 +159,14 @@ def main(argv: list[str] | None = None) -> None:
             say(f"{r['run']}: " + (r["error"] if "error" in r else
                 f"Chamfer x1000 {r['chamfer_x1000']:.3f}, {r['seconds']:.0f} s, "
                 f"{r['frames_used']}/{r['frames']} frames posed"))
-    # the ceiling over the shapes that ran, one row per category and source
+    # the ceiling (the prior's dense-sample fit, its report.json) over the shapes that ran,
+    # one row per category and source
+    fits = {cat: prior_figures(cat)["ceiling"] for cat in a.categories}
     ran = {j[0].name: j[0] for j in jobs}
+    ceiling_of = {n: fits[sh.category][n] for n, sh in ran.items() if n in fits[sh.category]}
     ceilings: dict[str, list[float]] = {}
-    for sh in ran.values():
-        group = sh.category + (" (real)" if sh.real else "")
-        ceilings.setdefault(group, []).extend(ceiling(sh.category, [sh.name]))
-    ceiling_of = {n: prior_figures(sh.category)["ceiling"].get(n) for n, sh in ran.items() if sh.real}
+    for n, sh in ran.items():
+        ceilings.setdefault(_group(sh.category, sh.real), []).extend([ceiling_of[n]] if n in ceiling_of else [])
     md = table(results, ceilings)
     if (per := real_table(results, ceiling_of)):
         md += "\n\nReal validation meshes, one by one:\n\n" + per

@@ -113,20 +113,18 @@ def _save(out: Path, dec: dc.Decoder, codes: torch.Tensor, opt, epoch: int, seco
             (out / sub / f"{e}.pth").unlink()
 
 
-def _same_dir(prior: str, out: Path) -> bool:
-    from .config import mesh_folder
-
-    return mesh_folder(prior).resolve() == out.resolve()
-
-
-def warm_start(dec: dc.Decoder, emb: torch.nn.Embedding, names: list[str], prior: str) -> int:
+def warm_start(dec: dc.Decoder, emb: torch.nn.Embedding, names: list[str], prior: str,
+               out: Path | None = None) -> int:
     """Start ``dec`` from the prior in ``prior`` and each code of ``emb`` [len(names), L] whose
     shape (by name) that prior trained on from its learned code; the number of codes copied.
-    A prior of another architecture is an InputError."""
+    A prior of another architecture, or one that is the run's fresh output folder ``out``
+    (starting over there deletes it), is an InputError."""
     from ..errors import InputError
     from .config import mesh_folder
 
     root = mesh_folder(prior)  # the same path rule as mesh folders: relative from the repository
+    if out is not None and root.resolve() == out.resolve():
+        raise InputError(out, "prior.training.init_from is this run's own output folder; train into another out")
     if not (root / "specs.json").is_file():
         raise InputError(root, "no trained prior here (specs.json missing) for prior.training.init_from")
     base = dc.Decoder.load(root)
@@ -205,16 +203,12 @@ def train(cfg: DictConfig | TrainApp, progress: Progress | None = None) -> Train
         opt.load_state_dict(state["optimizer_state_dict"])
         start, seconds = int(state["epoch"]), float(state["train_seconds"])
     else:
-        if t.init_from and _same_dir(t.init_from, out):  # starting over would delete the start
-            from ..errors import InputError
-
-            raise InputError(out, "prior.training.init_from is this run's own output folder; train into another out")
+        if t.init_from:  # before the start-over below deletes anything
+            warm_start(dec, emb, names, t.init_from, out)
         for stale in ("ModelParameters", "LatentCodes", "OptimizerParameters"):
             shutil.rmtree(out / stale, ignore_errors=True)
         (out / "log.csv").unlink(missing_ok=True)
         (out / "specs.json").unlink(missing_ok=True)
-        if t.init_from:
-            warm_start(dec, emb, names, t.init_from)
     (out / "specs.json").write_text(json.dumps({**_specs_extras(p), **spec.to_specs()}, indent=2))
     (out / "split.json").write_text(json.dumps({
         "category": p.source.category, "train": names,

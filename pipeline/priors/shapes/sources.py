@@ -27,6 +27,9 @@ def missing_folders(src: SourceConfig) -> list[str]:
 def resolve_sources(src: SourceConfig, with_meshes: bool = True) -> Split:
     """The shapes of ``src``; a mesh folder that is missing or lacks a named validation mesh is
     a MeshError (one line, naming it)."""
+    # Settings first, before any mesh is read (a bad factor would fail inside the copy).
+    if any(len(st) != 3 or min(st) <= 0 for m in src.meshes for st in m.stretch):
+        raise MeshError("prior.source.meshes[].stretch entries must be three positive factors [sx, sy, sz]")
     train, val, test, repeats = [], [], [], []
     if src.procedural:
         train += [make(src.category, s) for s in range(*src.train_seeds)]
@@ -56,8 +59,6 @@ def resolve_sources(src: SourceConfig, with_meshes: bool = True) -> Split:
                 repeats += [m.repeat] * len(copies)
     if not train:
         raise MeshError("no training shapes: enable prior.source.procedural or add prior.source.meshes")
-    if any(len(st) != 3 or min(st) <= 0 for m in src.meshes for st in m.stretch):
-        raise MeshError("prior.source.meshes[].stretch entries must be three positive factors [sx, sy, sz]")
     if any(r < 1 for r in repeats):
         raise MeshError("prior.source.meshes[].repeat must be >= 1")
     return Split(train, val, test, repeats)
