@@ -12,9 +12,16 @@ any) give its radius and the ground it stands on. Then, per view:
    occluded in one neighbour still matches in another.
 2. **GrabCut** (OpenCV) from those scores: confident object / background pixels as hard
    labels, the rest as probable ones, everything whose ray misses the ball as background;
-   specks apart from the main part dropped. (A visual hull of these masks, projected back as
-   a second GrabCut's prior, lowered the mean IoU: 0.857 -> 0.845 on a pmo_ground chair,
-   0.935 -> 0.922 on a handheld one: the carve loses thin parts that most views hold.)
+   specks apart from the main part dropped.
+3. **Vote hull** (``hull_passes``): the views vote on voxels (a voxel is in the loose hull
+   when ``hull_keep`` of the views that see it hold it, in the tight one at ``hull_sure``),
+   and each view's GrabCut runs again with its stereo labels kept, background outside the
+   loose hull's footprint, and the tight hull as the prior of a view that lost part of it.
+   On 6 pmo_ground scenes (given cameras) the mean IoU went 0.877 -> 0.937, on 6 handheld
+   ones it stayed 0.967. (A strict hull, every view agreeing, lowered it: 0.857 -> 0.845 on a
+   pmo_ground chair, 0.935 -> 0.922 on a handheld one: the carve loses thin parts that most
+   views hold. So did a second GrabCut that dropped the stereo's labels: the gaps between a
+   backrest's slats, which few views of a handheld arc see through, filled in.)
 
 Frames: the frames' own pixel convention (centres at +0.5, K = fx, fy, cx, cy).
 """
@@ -39,6 +46,10 @@ class SegmentConfig:
     min_texture: float = 4.0  # grey-level std below which a window decides nothing
     confident: float = 0.15  # score margin for a hard label
     grabcut_iters: int = 5
+    hull_passes: int = 1  # rounds of the multi-view refinement (0: each view on its own)
+    hull_keep: float = 0.6  # a voxel is in the loose hull when this share of the views that see it hold it
+    hull_sure: float = 0.9  # and in the tight hull at this share
+    hull_lost: float = 0.7  # a view whose mask holds less than this share of the tight hull lost part of the object
 
 
 def nearest_point(o: np.ndarray, d: np.ndarray) -> np.ndarray:
@@ -222,6 +233,7 @@ def grabcut(img_bgr: np.ndarray, fg: np.ndarray, bg: np.ndarray, prob_fg: np.nda
     if not (m == cv2.GC_FGD).any() and not (m == cv2.GC_PR_FGD).any():
         return np.zeros(m.shape, bool)
     bgd, fgd = np.zeros((1, 65)), np.zeros((1, 65))
+    cv2.setRNGSeed(0)  # its GMMs start from k-means on OpenCV's global generator: same input, same mask
     try:
         cv2.grabCut(img_bgr, m, None, bgd, fgd, iters, cv2.GC_INIT_WITH_MASK)
     except cv2.error:  # one of the classes empty: keep the labels as they are
@@ -242,6 +254,103 @@ def keep_main(mask: np.ndarray, seeds: np.ndarray | None = None, share: float = 
             cand = seeded[seeded > 0]
     area = stats[cand, cv2.CC_STAT_AREA]
     return np.isin(lab, cand[area >= share * area.max()])
+
+
+def _project(X: np.ndarray, K, R, t) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pixel coordinates u, v (the frames' convention: pixel k spans [k, k + 1)) and z-depth
+    of world points X [M, 3] in a camera K (fx, fy, cx, cy), R, t."""
+    x = X @ R.T + t
+    z = x[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return K[0] * x[:, 0] / z + K[2], K[1] * x[:, 1] / z + K[3], z
+
+
+def _votes(X: np.ndarray, masks: np.ndarray, K, R, t) -> np.ndarray:
+    """The share [M] of the views that see each point X [M, 3] (in front, inside the frame)
+    whose mask holds it; 0 where fewer than half the views (or 3) see it: a point near the
+    frames' edge that two views see and hold by chance is not evidence."""
+    N, H, W = masks.shape
+    held, seen = np.zeros(len(X), np.int32), np.zeros(len(X), np.int32)
+    for i in range(N):
+        u, v, z = _project(X, K[i], R[i], t[i])
+        ok = (z > 0) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+        seen[ok] += 1
+        held[ok] += masks[i][v[ok].astype(int), u[ok].astype(int)]
+    return np.where(seen >= max(3, N // 2), held / np.maximum(seen, 1), 0.0)
+
+
+def _grid(lo: np.ndarray, hi: np.ndarray, step: float) -> np.ndarray:
+    """Cell centres [M, 3] of a grid of ``step`` covering the box lo..hi."""
+    n = np.maximum(np.ceil((hi - lo) / step).astype(int), 1)
+    axes = [lo[k] + (np.arange(n[k]) + 0.5) * step for k in range(3)]
+    return np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+
+
+def vote_hull(masks: np.ndarray, K, R, t, centre: np.ndarray, radius: float, plane,
+              keep: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """A visual hull by vote: voxel centres [M, 3] above the ground, the share [M] of the
+    views seeing each that hold it in their mask (``masks`` [N, H, W]), and the voxel size.
+
+    A strict hull (every view must agree) loses every thin part that one view misses; a vote
+    keeps what most views hold and drops what only a few do (a patch of background in one
+    view lies in no other view's mask). A coarse pass over the object's ball finds the box
+    of the voxels at ``keep``; the fine pass fills it with voxels about a pixel across at the
+    object's distance, so that the hull projects back without holes."""
+    def above(X):
+        return X if plane is None else X[X @ plane[0] - plane[1] > 0]
+
+    coarse = above(_grid(centre - radius, centre + radius, 2 * radius / 48))
+    coarse = coarse[np.linalg.norm(coarse - centre, axis=1) < radius]
+    share = _votes(coarse, masks, K, R, t)
+    if not (share >= keep).any():
+        return np.zeros((0, 3)), np.zeros(0), 1.0
+    pad = 2 * radius / 48
+    lo, hi = coarse[share >= keep].min(0) - pad, coarse[share >= keep].max(0) + pad
+    C = -np.einsum("nji,nj->ni", R, t)
+    step = float(np.median(np.linalg.norm(C - centre, axis=1)) / np.median(K[:, 0]))  # one pixel there
+    step = max(step, float(np.prod(hi - lo) / 4e6) ** (1 / 3))  # at most ~4M voxels
+    fine = above(_grid(lo, hi, step))
+    return fine, _votes(fine, masks, K, R, t), step
+
+
+def hull_footprint(X: np.ndarray, K, R, t, size: tuple[int, int], step: float) -> np.ndarray:
+    """Pixels [H, W] bool covered by voxels X [M, 3] of size ``step``: their centres splatted,
+    then closed over the voxel's footprint at their median depth."""
+    H, W = size
+    out = np.zeros(size, np.uint8)
+    u, v, z = _project(X, K, R, t)
+    ok = (z > 0) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    if not ok.any():
+        return out > 0
+    out[v[ok].astype(int), u[ok].astype(int)] = 1
+    k = 2 * max(1, int(np.ceil(K[0] * step / np.median(z[ok])))) + 1
+    return cv2.morphologyEx(out, cv2.MORPH_CLOSE, np.ones((k, k), np.uint8)) > 0
+
+
+def refine_masks(frames: np.ndarray, masks: np.ndarray, hard: np.ndarray, K, R, t, centre: np.ndarray,
+                 radius: float, plane, cfg: SegmentConfig) -> np.ndarray:
+    """Each view's mask [N, H, W] redone with what the other views say: GrabCut again, the
+    stereo's own hard labels ``hard`` [N, 2, H, W] (object, background) kept, everything
+    outside the loose vote hull's footprint now background too (the patches of background
+    one view took), the view's own mask inside it probable object, and the tight hull sure
+    object where the view agrees. A view that lost a good part of the tight hull (a leg
+    against the gravel, a table top seen edge-on) gets the tight hull as probable object."""
+    X, share, step = vote_hull(masks, K, R, t, centre, radius, plane, cfg.hull_keep)
+    if not len(X):
+        return masks
+    size = masks.shape[1:]
+    grow = np.ones((5, 5), np.uint8)
+    out = []
+    for i, m in enumerate(masks):
+        loose = hull_footprint(X[share >= cfg.hull_keep], K[i], R[i], t[i], size, step)
+        tight = hull_footprint(X[share >= cfg.hull_sure], K[i], R[i], t[i], size, step)
+        fg = hard[i, 0] | (cv2.erode((m & tight).astype(np.uint8), grow) > 0)
+        prob = m & loose
+        if (m & tight).sum() < cfg.hull_lost * tight.sum():
+            prob |= tight
+        allowed = cv2.dilate(loose.astype(np.uint8), grow) > 0
+        out.append(keep_main(grabcut(frames[i], fg, hard[i, 1], prob, allowed, cfg.grabcut_iters), fg))
+    return np.stack(out)
 
 
 def estimate_masks(frames: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray, points: np.ndarray | None,
@@ -266,7 +375,7 @@ def estimate_masks(frames: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarr
     # Stereo points sit on the sweep's depth steps (about 2% of the distance apart).
     plane = ground_plane(points, up, centre, dist, rng, 0.02 if stereo else 0.01) if points is not None else None
     radius = object_ball(points, plane, centre, dist)
-    masks = []
+    masks, hard = [], []
     # A window straddling the outline matches at the object's depth on both sides of it:
     # hard object labels are pulled in by half a window.
     shrink = np.ones((cfg.window, cfg.window), np.uint8)
@@ -280,9 +389,12 @@ def estimate_masks(frames: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarr
         # The object is the part the stereo is sure of, not a patch of background GrabCut
         # liked better (a table seen edge-on: its thin top gave few sure pixels).
         masks.append(keep_main(m, sure))
+        hard.append((fg_hard & allowed, bg_hard))
         if progress:
             progress(i + 1, N)
-    masks = np.stack(masks)
+    masks, hard = np.stack(masks), np.array(hard)
+    for _ in range(cfg.hull_passes):
+        masks = refine_masks(frames, masks, hard, K, R, t, centre, radius, plane, cfg)
     info = {"centre": centre.tolist(), "radius": radius, "camera_distance": dist,
             "ground_plane": None if plane is None else {"normal": plane[0].tolist(), "offset": plane[1]},
             "object_fraction": float(masks.mean()), "points_from": "stereo" if stereo else "sfm"}

@@ -39,6 +39,53 @@ def test_look_at_point_and_ball_footprint():
     assert foot[far < r_px - 1.5].all() and not foot[far > r_px + 1.5].any()
 
 
+def _orbit_of_a_ball(n=16, size=(90, 120)):
+    """Cameras on a ring around a ball (centre 0, radius 0.5) and its exact masks [n, H, W]."""
+    ang = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    eyes = np.c_[2.5 * np.sin(ang), np.full(n, -0.6), 2.5 * np.cos(ang)]
+    cams = dc.Camera.look_at(eyes, np.zeros(3), [0.0, -1.0, 0.0], [150.0, 150.0, 60.0, 45.0], size,
+                             dtype=torch.float64)
+    K, R, t = cams.K.numpy(), cams.R.numpy(), cams.t.numpy()
+    truth = np.stack([segment.ball_footprint(K[i], R[i], t[i], np.zeros(3), 0.5, size) for i in range(n)])
+    return K, R, t, truth
+
+
+def test_vote_hull_holds_what_most_views_hold():
+    """True masks: every voxel inside the ball is held by all views that see it, and none far
+    outside it is. A strip of background added to one view's mask moves no voxel's share by
+    more than one view's vote (a voxel counts only where at least half the views see it)."""
+    K, R, t, truth = _orbit_of_a_ball()
+    X, share, step = segment.vote_hull(truth, K, R, t, np.zeros(3), 1.0, None, 0.5)
+    r = np.linalg.norm(X, axis=1)
+    assert 0.005 < step < 0.05 and (share[r < 0.5 - 2 * step] == 1).all()
+    assert (share[r > 0.8] < 1).all()
+    bad = truth.copy()
+    bad[0, :, :15] = True  # a strip of background in one view
+    share_bad = segment._votes(X, bad, K, R, t)
+    assert 0 < np.abs(share_bad - share).max() <= 1 / 8 + 1e-9
+
+
+def test_refine_masks_restores_a_lost_part_and_drops_a_stray_one():
+    """A red textured ball on green noise; one view's mask lost its lower half, another's holds
+    a patch of background. The refinement, from the other views' votes, gives back both views
+    at IoU >= 0.95 against the exact footprint, and leaves the good views as good."""
+    K, R, t, truth = _orbit_of_a_ball()
+    rng = np.random.default_rng(0)
+    n, H, W = truth.shape
+    frames = np.where(truth[..., None], [40, 40, 200], [60, 170, 60]) + rng.normal(0, 12, (n, H, W, 3))
+    frames = np.clip(frames, 0, 255).astype(np.uint8)
+    masks = truth.copy()
+    masks[0, 45:] = False
+    masks[3, 5:25, 5:25] = True
+    cfg = segment.SegmentConfig()
+    no_labels = np.zeros((n, 2, H, W), bool)  # no stereo: the votes and the colours alone
+    out = segment.refine_masks(frames, masks, no_labels, K, R, t, np.zeros(3), 1.0, None, cfg)
+    iou = [(a & b).sum() / (a | b).sum() for a, b in zip(out, truth)]
+    before = [(a & b).sum() / (a | b).sum() for a, b in zip(masks, truth)]
+    assert before[0] < 0.7 and before[3] < 0.9
+    assert min(iou) >= 0.95, iou
+
+
 def test_ground_plane_from_points():
     rng = np.random.default_rng(0)
     up = np.array([0.0, -1.0, 0.0])  # OpenCV world: y down
