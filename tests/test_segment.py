@@ -84,6 +84,9 @@ def test_refine_masks_restores_a_lost_part_and_drops_a_stray_one():
     before = [(a & b).sum() / (a | b).sum() for a, b in zip(masks, truth)]
     assert before[0] < 0.7 and before[3] < 0.9
     assert min(iou) >= 0.95, iou
+    # GrabCut's k-means start is seeded: the same input gives the same masks.
+    cv2.randu(np.zeros(8), 0, 1)  # move OpenCV's global generator on
+    assert (segment.refine_masks(frames, masks, no_labels, K, R, t, np.zeros(3), 1.0, None, cfg) == out).all()
 
 
 def test_ground_plane_from_points():
