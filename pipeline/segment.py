@@ -256,27 +256,29 @@ def keep_main(mask: np.ndarray, seeds: np.ndarray | None = None, share: float = 
     return np.isin(lab, cand[area >= share * area.max()])
 
 
-def _project(X: np.ndarray, K, R, t) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Pixel coordinates u, v (the frames' convention: pixel k spans [k, k + 1)) and z-depth
-    of world points X [M, 3] in a camera K (fx, fy, cx, cy), R, t."""
+def pixels_of(X: np.ndarray, K, R, t, size: tuple[int, int]):
+    """Where world points X [M, 3] fall in a camera K (fx, fy, cx, cy), R, t of ``size``
+    (H, W): integer rows and columns [M] (the frames' convention: pixel k spans [k, k + 1);
+    0 where not seen), whether each is in front and inside the frame [M] bool, and z-depth [M]."""
+    H, W = size
     x = X @ R.T + t
     z = x[:, 2]
     with np.errstate(divide="ignore", invalid="ignore"):
-        return K[0] * x[:, 0] / z + K[2], K[1] * x[:, 1] / z + K[3], z
+        u, v = K[0] * x[:, 0] / z + K[2], K[1] * x[:, 1] / z + K[3]
+    ok = (z > 0) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    return np.where(ok, v, 0).astype(int), np.where(ok, u, 0).astype(int), ok, z
 
 
-def _votes(X: np.ndarray, masks: np.ndarray, K, R, t) -> np.ndarray:
+def view_votes(X: np.ndarray, masks: np.ndarray, K, R, t, min_seen: int) -> np.ndarray:
     """The share [M] of the views that see each point X [M, 3] (in front, inside the frame)
-    whose mask holds it; 0 where fewer than half the views (or 3) see it: a point near the
-    frames' edge that two views see and hold by chance is not evidence."""
-    N, H, W = masks.shape
+    whose mask [N, H, W] holds it; 0 where fewer than ``min_seen`` views see it (a point near
+    the frames' edge that two views see and hold by chance is not evidence)."""
     held, seen = np.zeros(len(X), np.int32), np.zeros(len(X), np.int32)
-    for i in range(N):
-        u, v, z = _project(X, K[i], R[i], t[i])
-        ok = (z > 0) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
-        seen[ok] += 1
-        held[ok] += masks[i][v[ok].astype(int), u[ok].astype(int)]
-    return np.where(seen >= max(3, N // 2), held / np.maximum(seen, 1), 0.0)
+    for i in range(len(masks)):
+        vi, ui, ok, _ = pixels_of(X, K[i], R[i], t[i], masks.shape[1:])
+        seen += ok
+        held += ok & masks[i][vi, ui].astype(bool)
+    return np.where(seen >= min_seen, held / np.maximum(seen, 1), 0.0)
 
 
 def _grid(lo: np.ndarray, hi: np.ndarray, step: float) -> np.ndarray:
@@ -299,30 +301,29 @@ def vote_hull(masks: np.ndarray, K, R, t, centre: np.ndarray, radius: float, pla
     def above(X):
         return X if plane is None else X[X @ plane[0] - plane[1] > 0]
 
-    coarse = above(_grid(centre - radius, centre + radius, 2 * radius / 48))
+    min_seen = max(3, len(masks) // 2)
+    coarse_step = 2 * radius / 48
+    coarse = above(_grid(centre - radius, centre + radius, coarse_step))
     coarse = coarse[np.linalg.norm(coarse - centre, axis=1) < radius]
-    share = _votes(coarse, masks, K, R, t)
-    if not (share >= keep).any():
+    held = coarse[view_votes(coarse, masks, K, R, t, min_seen) >= keep]
+    if not len(held):
         return np.zeros((0, 3)), np.zeros(0), 1.0
-    pad = 2 * radius / 48
-    lo, hi = coarse[share >= keep].min(0) - pad, coarse[share >= keep].max(0) + pad
+    lo, hi = held.min(0) - coarse_step, held.max(0) + coarse_step
     C = -np.einsum("nji,nj->ni", R, t)
     step = float(np.median(np.linalg.norm(C - centre, axis=1)) / np.median(K[:, 0]))  # one pixel there
     step = max(step, float(np.prod(hi - lo) / 4e6) ** (1 / 3))  # at most ~4M voxels
     fine = above(_grid(lo, hi, step))
-    return fine, _votes(fine, masks, K, R, t), step
+    return fine, view_votes(fine, masks, K, R, t, min_seen), step
 
 
 def hull_footprint(X: np.ndarray, K, R, t, size: tuple[int, int], step: float) -> np.ndarray:
     """Pixels [H, W] bool covered by voxels X [M, 3] of size ``step``: their centres splatted,
     then closed over the voxel's footprint at their median depth."""
-    H, W = size
     out = np.zeros(size, np.uint8)
-    u, v, z = _project(X, K, R, t)
-    ok = (z > 0) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
+    vi, ui, ok, z = pixels_of(X, K, R, t, size)
     if not ok.any():
         return out > 0
-    out[v[ok].astype(int), u[ok].astype(int)] = 1
+    out[vi[ok], ui[ok]] = 1
     k = 2 * max(1, int(np.ceil(K[0] * step / np.median(z[ok])))) + 1
     return cv2.morphologyEx(out, cv2.MORPH_CLOSE, np.ones((k, k), np.uint8)) > 0
 
@@ -340,10 +341,11 @@ def refine_masks(frames: np.ndarray, masks: np.ndarray, hard: np.ndarray, K, R, 
         return masks
     size = masks.shape[1:]
     grow = np.ones((5, 5), np.uint8)
+    X_loose, X_tight = X[share >= cfg.hull_keep], X[share >= cfg.hull_sure]
     out = []
     for i, m in enumerate(masks):
-        loose = hull_footprint(X[share >= cfg.hull_keep], K[i], R[i], t[i], size, step)
-        tight = hull_footprint(X[share >= cfg.hull_sure], K[i], R[i], t[i], size, step)
+        loose = hull_footprint(X_loose, K[i], R[i], t[i], size, step)
+        tight = hull_footprint(X_tight, K[i], R[i], t[i], size, step)
         fg = hard[i, 0] | (cv2.erode((m & tight).astype(np.uint8), grow) > 0)
         prob = m & loose
         if (m & tight).sum() < cfg.hull_lost * tight.sum():
@@ -389,7 +391,7 @@ def estimate_masks(frames: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarr
         # The object is the part the stereo is sure of, not a patch of background GrabCut
         # liked better (a table seen edge-on: its thin top gave few sure pixels).
         masks.append(keep_main(m, sure))
-        hard.append((fg_hard & allowed, bg_hard))
+        hard.append((fg_hard, bg_hard))
         if progress:
             progress(i + 1, N)
     masks, hard = np.stack(masks), np.array(hard)

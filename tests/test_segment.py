@@ -61,7 +61,7 @@ def test_vote_hull_holds_what_most_views_hold():
     assert (share[r > 0.8] < 1).all()
     bad = truth.copy()
     bad[0, :, :15] = True  # a strip of background in one view
-    share_bad = segment._votes(X, bad, K, R, t)
+    share_bad = segment.view_votes(X, bad, K, R, t, len(bad) // 2)
     assert 0 < np.abs(share_bad - share).max() <= 1 / 8 + 1e-9
 
 

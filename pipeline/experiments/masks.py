@@ -69,10 +69,11 @@ def table(rows: list[dict], args) -> str:
              "Mean over views of the IoU with the true mask, per scene, then the mean of the scenes.", "",
              "| preset | category | scenes | mean IoU | worst scene | worst view |", "|---|---|---|---|---|---|"]
     for s in args.scenes:
-        for c in args.categories + ["**all**"]:  # the target is a preset's mean over its scenes
-            g = [r for r in ok if r["scene"] == s and (r["category"] == c or c == "**all**")]
+        # one row per category, then the preset's mean over all its scenes (what the target asks)
+        for label, cats in [(c, {c}) for c in args.categories] + [("**all**", set(args.categories))]:
+            g = [r for r in ok if r["scene"] == s and r["category"] in cats]
             if g:
-                lines.append(f"| {s} | {c} | {len(g)} | {fmt(np.mean([r['mean_iou'] for r in g]))} | "
+                lines.append(f"| {s} | {label} | {len(g)} | {fmt(np.mean([r['mean_iou'] for r in g]))} | "
                              f"{fmt(min(r['mean_iou'] for r in g))} | {fmt(min(r['min_iou'] for r in g))} |")
     if ok:
         lines += ["", f"All {len(ok)} scenes: mean IoU **{fmt(np.mean([r['mean_iou'] for r in ok]))}**, "

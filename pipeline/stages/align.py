@@ -27,7 +27,7 @@ from ..config import torch_device
 from ..errors import InputError
 from ..formats import CAMERAS, Similarity, read_given_start, stage_cameras, write_init
 from ..priors.load import decoder_mesh, load_prior
-from ..segment import nearest_point
+from ..segment import nearest_point, view_votes
 from .contract import StageResult, cached, done_key, input_text, settings_hash
 from .observe import observations
 from .lin import Raycaster
@@ -39,17 +39,10 @@ KEY_FIGURE = "best_iou"
 
 def _carve(cams: dc.Camera, masks: np.ndarray, lo: np.ndarray, hi: np.ndarray, res: int, agree: float):
     """Voxel centres of the box [lo, hi] inside the masks of >= ``agree`` of the views seeing them."""
-    H, W = cams.size
     axes = [np.linspace(lo[i], hi[i], res) for i in range(3)]
     pts = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
-    uvp, z = cams.project(torch.tensor(pts)[None].expand(cams.B, -1, -1))
-    u, v = uvp[..., 0].numpy(), uvp[..., 1].numpy()
-    seen = (z.numpy() > 0) & (u >= 0) & (u < W) & (v >= 0) & (v < H)
-    ui, vi = np.clip(u.astype(int), 0, W - 1), np.clip(v.astype(int), 0, H - 1)
-    inside = np.stack([masks[b][vi[b], ui[b]] for b in range(cams.B)]) & seen
-    n_seen = seen.sum(0)
-    keep = (n_seen >= max(2, cams.B // 2)) & (inside.sum(0) >= agree * n_seen)
-    return pts[keep], (hi - lo) / (res - 1)
+    share = view_votes(pts, masks, cams.K.numpy(), cams.R.numpy(), cams.t.numpy(), max(2, cams.B // 2))
+    return pts[share >= agree], (hi - lo) / (res - 1)
 
 
 def visual_hull(cams: dc.Camera, masks: np.ndarray, res: int = 64, agree: float = 0.9):
