@@ -37,7 +37,7 @@ def depth_loss(out: RenderOutput, depth: torch.Tensor, kind: str = "l1") -> torc
 
 
 def silhouette_loss(out: RenderOutput, mask: torch.Tensor, margin: float = 1e-2,
-                    miss_weight: float = 1.0) -> torch.Tensor:
+                    miss_weight: float = 1.0, weight: torch.Tensor | None = None) -> torch.Tensor:
     """DIST's silhouette loss on the smallest f along each ray.
 
     Object pixels the render misses pull that value down to 0 (``relu(f_min)``); background
@@ -47,12 +47,16 @@ def silhouette_loss(out: RenderOutput, mask: torch.Tensor, margin: float = 1e-2,
     threshold, keeps the gradient alive. ``miss_weight`` scales the missed object pixels'
     term: every wrong pixel pulls with a unit gradient on its f, and left equal the two kinds
     settle on thin parts too thin and narrow gaps filled (see the optimize stage).
-    mask: [B, H, W] (or [B, N]) bool. Averaged over all pixels.
+    mask: [B, H, W] (or [B, N]) bool; ``weight``: the same shape, each pixel's weight (0 or
+    False where the mask's label is not to be trusted; sampled rays: 1 / their chance of being
+    drawn), or None. Averaged over all pixels.
     """
     mask = mask.bool()
     f = out.min_sdf
     loss = miss_weight * torch.where(mask & ~out.hit, torch.relu(f), torch.zeros_like(f))
     loss = loss + torch.where(~mask & out.hit, torch.relu(margin - f), torch.zeros_like(f))
+    if weight is not None:
+        loss = loss * weight.to(loss.dtype)
     return loss.mean()
 
 

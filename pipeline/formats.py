@@ -408,12 +408,14 @@ def write_depth(path: Path, depth: np.ndarray) -> None:
     cv2.imwrite(str(path), np.clip(np.rint(depth.astype(np.float64) * 1000.0), 0, 65535).astype(np.uint16))
 
 
-def write_observations(workdir: Path, masks: np.ndarray | None, depth: np.ndarray | None) -> None:
-    """``observe/masks.npy`` bool [N, H, W] and ``observe/depth.npy`` float32 metres [N, H, W],
-    frames in cameras.json order; what is None is removed."""
+def write_observations(workdir: Path, masks: np.ndarray | None, depth: np.ndarray | None,
+                       unsure: np.ndarray | None = None) -> None:
+    """``observe/masks.npy`` bool [N, H, W], ``observe/depth.npy`` float32 metres [N, H, W]
+    and ``observe/unsure.npy`` bool [N, H, W] (pixels whose mask label is not to be trusted:
+    estimated masks), frames in cameras.json order; what is None is removed."""
     out = Path(workdir) / "observe"
     out.mkdir(parents=True, exist_ok=True)
-    for name, a in (("masks.npy", masks), ("depth.npy", depth)):
+    for name, a in (("masks.npy", masks), ("depth.npy", depth), ("unsure.npy", unsure)):
         if a is None:
             (out / name).unlink(missing_ok=True)
         else:
@@ -431,6 +433,15 @@ def read_observations(workdir: Path) -> tuple[np.ndarray | None, np.ndarray | No
         except (ValueError, OSError, EOFError):
             raise InputError(p, "damaged (rerun with force=[observe])") from None
     return got[0], got[1]
+
+
+def read_unsure(workdir: Path) -> np.ndarray | None:
+    """``observe/unsure.npy`` bool [N, H, W], or None where every mask label is trusted."""
+    p = Path(workdir) / "observe" / "unsure.npy"
+    try:
+        return np.load(p) if p.exists() else None
+    except (ValueError, OSError, EOFError):
+        raise InputError(p, "damaged (rerun with force=[observe])") from None
 
 
 # -- align's start, optimize's fit ------------------------------------------------------------

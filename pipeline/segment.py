@@ -22,6 +22,8 @@ any) give its radius and the ground it stands on. Then, per view:
    pmo_ground chair, 0.935 -> 0.922 on a handheld one: the carve loses thin parts that most
    views hold. So did a second GrabCut that dropped the stereo's labels: the gaps between a
    backrest's slats, which few views of a handheld arc see through, filled in.)
+4. **Contact gap** (``contact_slab``): where the hull ends above the ground, the pixels that
+   see the gap between them are marked unsure rather than background (see ``contact_gap``).
 
 Frames: the frames' own pixel convention (centres at +0.5, K = fx, fy, cx, cy).
 """
@@ -50,6 +52,9 @@ class SegmentConfig:
     hull_keep: float = 0.6  # a voxel is in the loose hull when this share of the views that see it hold it
     hull_sure: float = 0.9  # and in the tight hull at this share
     hull_lost: float = 0.7  # a view whose mask holds less than this share of the tight hull lost part of the object
+    contact_slab: float = 0.1  # the hull's lowest part, as a share of its height, that is extended to the ground
+    contact_grow: int = 1  # cells (voxels) the extended part is widened by on the ground
+    contact_max: float = 0.5  # a longer gap, as a share of the hull's height: the object stands on something else
 
 
 def nearest_point(o: np.ndarray, d: np.ndarray) -> np.ndarray:
@@ -355,11 +360,55 @@ def refine_masks(frames: np.ndarray, masks: np.ndarray, hard: np.ndarray, K, R, 
     return np.stack(out)
 
 
+def contact_gap(masks: np.ndarray, K, R, t, centre: np.ndarray, radius: float, plane,
+                cfg: SegmentConfig) -> np.ndarray:
+    """Pixels [N, H, W] bool that a mask calls background where the object may stand: rays
+    through the gap between the vote hull's lowest part and the ground below it.
+
+    The object rests on the ground, yet near the contact its foot and the ground lie at one
+    depth, so the stereo cannot tell them apart, and a dark leg in its own shadow is the
+    gravel's colour too: the masks of most views then lose the lower legs together, and no
+    vote across views brings them back (pmo_ground chair 10000: the hull ended 20% above
+    the ground). Those pixels are neither object nor background: the fit leaves them to the
+    prior instead of carving the legs away. The gap is the hull's lowest ``contact_slab`` of
+    its height, projected onto the ground (``contact_grow`` cells wider) and extruded from
+    the ground to it; none when there is no ground plane, the hull reaches it, or the gap is
+    more than ``contact_max`` of the hull's height (a stand the masks rightly left out).
+    (pmo_ground chair 10000 with COLMAP's poses: a gap of 16% of the hull's height.)"""
+    N, H, W = masks.shape
+    none = np.zeros(masks.shape, bool)
+    if plane is None:
+        return none
+    X, share, step = vote_hull(masks, K, R, t, centre, radius, plane, cfg.hull_keep)
+    X = X[share >= cfg.hull_keep]
+    if not len(X):
+        return none
+    n, d = plane
+    h = X @ n - d  # heights above the ground
+    bottom, top = float(h.min()), float(h.max())
+    if bottom < 2 * step or bottom > cfg.contact_max * (top - bottom):  # on the ground, or on a stand
+        return none
+    slab = X[h < bottom + cfg.contact_slab * (top - bottom)]
+    e1 = np.cross(n, [1.0, 0, 0] if abs(n[0]) < 0.9 else [0, 1.0, 0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(n, e1)
+    cells = np.unique(np.round(np.stack([slab @ e1, slab @ e2], 1) / step).astype(int), axis=0)
+    g = cfg.contact_grow
+    grow = np.stack(np.meshgrid(np.arange(-g, g + 1), np.arange(-g, g + 1), indexing="ij"), -1).reshape(-1, 2)
+    cells = np.unique((cells[:, None] + grow[None]).reshape(-1, 2), axis=0)
+    levels = np.arange(0.0, bottom + step, step)
+    ground = (cells[:, :1] * e1 + cells[:, 1:] * e2) * step + d * n  # [C, 3] on the plane
+    gap = (ground[:, None] + levels[None, :, None] * n).reshape(-1, 3)
+    return np.stack([hull_footprint(gap, K[i], R[i], t[i], (H, W), step) for i in range(N)]) & ~masks
+
+
 def estimate_masks(frames: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray, points: np.ndarray | None,
-                   up: np.ndarray, cfg: SegmentConfig = SegmentConfig(), progress=None) -> tuple[np.ndarray, dict]:
+                   up: np.ndarray, cfg: SegmentConfig = SegmentConfig(), progress=None
+                   ) -> tuple[np.ndarray, np.ndarray, dict]:
     """Object masks [N, H, W] bool of ``frames`` [N, H, W, 3] uint8 BGR seen by cameras K [N, 4],
     R [N, 3, 3], t [N, 3] (world-to-camera), with COLMAP's sparse ``points`` [P, 3] (or None)
-    and the world ``up`` [3]; and what was found (centre, radius, plane, per-step figures)."""
+    and the world ``up`` [3]; the pixels [N, H, W] bool whose label is unsure (``contact_gap``);
+    and what was found (centre, radius, plane, per-step figures)."""
     N, H, W = frames.shape[:3]
     C = -np.einsum("nji,nj->ni", R, t)
     centre = look_at_point(R, C)
@@ -397,7 +446,9 @@ def estimate_masks(frames: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarr
     masks, hard = np.stack(masks), np.array(hard)
     for _ in range(cfg.hull_passes):
         masks = refine_masks(frames, masks, hard, K, R, t, centre, radius, plane, cfg)
+    unsure = contact_gap(masks, K, R, t, centre, radius, plane, cfg) if cfg.contact_slab > 0 else np.zeros_like(masks)
     info = {"centre": centre.tolist(), "radius": radius, "camera_distance": dist,
             "ground_plane": None if plane is None else {"normal": plane[0].tolist(), "offset": plane[1]},
-            "object_fraction": float(masks.mean()), "points_from": "stereo" if stereo else "sfm"}
-    return masks, info
+            "object_fraction": float(masks.mean()), "unsure_fraction": float(unsure.mean()),
+            "points_from": "stereo" if stereo else "sfm"}
+    return masks, unsure, info

@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation
 import dist_core as dc
 from dist_core import analytic as A
 from pipeline.stages.align import _normalisation, up_direction
-from pipeline.stages.optimize import outline_band, pixel_uv
+from pipeline.stages.optimize import outline_band, pixel_uv, ray_weights
 
 Q = Rotation.from_rotvec([1.2, -2.0, 0.7]).as_matrix()  # an arbitrary world frame (139 degrees)
 
@@ -78,6 +78,25 @@ def test_outline_band_holds_the_pixels_next_to_the_other_value():
         for dx in (-1, 0, 1):
             neigh |= pad[1 + dy:61 + dy, 1 + dx:81 + dx] != b
     assert np.array_equal(inb, neigh)
+
+
+def test_ray_weights_make_the_sampled_mean_the_frame_mean():
+    """Rays drawn as the fit draws them (uniform, a band, depth pixels): the weights are the
+    inverse of the mixture's density (which sums to one over the frame), and the weighted mean
+    of a per-pixel value over many draws is its mean over the whole frame, where the plain
+    mean over the draws is not."""
+    rng = np.random.default_rng(0)
+    n = 60 * 80
+    band, dp = np.arange(1000, 1400), rng.choice(n, 300, replace=False)
+    parts = [(1024, None), (1024, band), (512, dp)]
+    w_all = ray_weights(np.arange(n), n, parts)
+    assert abs((1 / w_all).sum() / n - 1) < 1e-12
+    value = rng.random(n) + 5 * np.isin(np.arange(n), band)  # costs concentrated in the band
+    draws = [np.concatenate([rng.integers(0, n, 1024), band[rng.integers(0, len(band), 1024)],
+                             dp[rng.integers(0, len(dp), 512)]]) for _ in range(400)]
+    weighted = np.mean([(ray_weights(p, n, parts) * value[p]).mean() for p in draws])
+    plain = np.mean([value[p].mean() for p in draws])
+    assert abs(weighted / value.mean() - 1) < 0.01 and plain > 2 * value.mean()
 
 
 def test_sampled_pixels_render_as_in_the_whole_image():

@@ -215,6 +215,27 @@ def test_silhouette_miss_weight_scales_the_missed_pixels_only():
         assert base > 0 and torch.allclose(heavy, k * base) and torch.allclose(g3, k * g1)
 
 
+def test_silhouette_loss_weights_pixels():
+    """A pixel of weight 0 (False) adds nothing, whichever way it is wrong; the others keep
+    their cost (the loss stays a mean over all pixels), scaled by their weight."""
+    sphere = A.Sphere(0.5)
+    out = dc.render(sphere, front_camera(SIZE), cfg())
+    mask = out.hit.clone()
+    drop, claim = interior(out.hit), ~out.hit & interior(~out.hit)
+    mask[drop], mask[claim] = False, True  # false hits and misses
+    wrong = drop | claim
+    assert drop.sum() > 20 and claim.sum() > 20
+    full = losses.silhouette_loss(out, mask)
+    assert full > 0
+    assert losses.silhouette_loss(out, mask, weight=~wrong).item() == 0.0
+    only_misses = losses.silhouette_loss(out, mask, weight=~drop)
+    assert torch.allclose(only_misses, losses.silhouette_loss(out, mask | drop))
+    assert torch.allclose(losses.silhouette_loss(out, mask, weight=torch.full(mask.shape, 2.5)), 2.5 * full)
+    loss = losses.silhouette_loss(out, mask, weight=~wrong)
+    loss.backward()
+    assert sphere.radius.grad == 0
+
+
 @pytest.mark.parametrize("target_radius,sign", [(0.6, -1), (0.4, 1)])
 def test_silhouette_loss_gradient_moves_toward_the_target(target_radius, sign):
     cam = front_camera(SIZE, B=2)

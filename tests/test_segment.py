@@ -89,6 +89,42 @@ def test_refine_masks_restores_a_lost_part_and_drops_a_stray_one():
     assert (segment.refine_masks(frames, masks, no_labels, K, R, t, np.zeros(3), 1.0, None, cfg) == out).all()
 
 
+def _ray_distances(K, R, t, size, axis_point, lo, hi, n=400):
+    """For every pixel [N, H, W]: the least distance from the vertical line x = axis_point
+    (world y down) of the ray's points with y in [lo, hi] (inf where the ray has none)."""
+    H, W = size
+    v, u = np.mgrid[0:H, 0:W] + 0.5
+    out = []
+    for k, r, tt in zip(K, R, t):
+        d_cam = np.stack([(u - k[2]) / k[0], (v - k[3]) / k[1], np.ones_like(u)], -1)
+        d = d_cam @ r  # world directions (R^T d_cam, row-wise)
+        o = -r.T @ tt
+        s = np.linspace(0, 6, n)
+        p = o + s[:, None, None, None] * d  # [n, H, W, 3]
+        dist = np.hypot(p[..., 0] - axis_point[0], p[..., 2] - axis_point[2])
+        inside = (p[..., 1] >= lo) & (p[..., 1] <= hi)
+        out.append(np.where(inside, dist, np.inf).min(0))
+    return np.stack(out)
+
+
+def test_contact_gap_is_the_column_between_the_hull_and_the_ground():
+    """A ball (radius 0.5) whose masks lost what held it up: with the ground 0.4 below it the
+    unsure pixels are those seeing the column under the ball's lowest tenth (a disc of radius
+    0.3 at its bottom cap) down to the ground; the ground at the ball's foot gives none."""
+    K, R, t, truth = _orbit_of_a_ball()
+    cfg = segment.SegmentConfig()
+    up = np.array([0.0, -1.0, 0.0])  # y down
+    gap = segment.contact_gap(truth, K, R, t, np.zeros(3), 1.0, (up, -0.9), cfg)
+    near = _ray_distances(K, R, t, truth.shape[1:], np.zeros(3), 0.55, 0.85)
+    far = _ray_distances(K, R, t, truth.shape[1:], np.zeros(3), 0.45, 0.95)
+    inside, outside = (near < 0.22) & ~truth, far > 0.42
+    assert inside.sum() > 500
+    assert gap[inside].mean() > 0.97 and not gap[outside].any() and not (gap & truth).any()
+    assert not segment.contact_gap(truth, K, R, t, np.zeros(3), 1.0, (up, -0.5), cfg).any()
+    assert not segment.contact_gap(truth, K, R, t, np.zeros(3), 1.0, (up, -1.2), cfg).any()  # 0.7: on a stand
+    assert not segment.contact_gap(truth, K, R, t, np.zeros(3), 1.0, None, cfg).any()
+
+
 def test_ground_plane_from_points():
     rng = np.random.default_rng(0)
     up = np.array([0.0, -1.0, 0.0])  # OpenCV world: y down
@@ -141,10 +177,16 @@ def test_estimated_masks_match_the_true_ones(chair, tmp_path):
     assert np.mean(iou) >= 0.85, iou
     assert len(list((wd / "observe" / "masks_estimated").glob("*.png"))) == len(names)
     assert cv2.imread(str(wd / "observe" / "masks_estimated.png")) is not None
-    # A rerun keeps them; given masks, when they appear, replace them.
+    unsure = observe.unsure_pixels(wd)  # the gap to the ground: background by the masks, not object
+    assert unsure.shape == masks.shape and not (unsure & masks).any()
+    assert res.summary["unsure_fraction"] == round(float(unsure.mean()), 4)
+    # A rerun keeps them; given masks, when they appear, replace them (and no pixel is unsure).
     assert not observe.run(cfg, wd).ran
     shutil.copytree(chair / "masks", src / "masks")
     res = observe.run(cfg, wd)
     assert res.ran and "masks_source" not in res.summary
-    assert (observe.observations(wd)[0] == truth).all()
+    assert (observe.observations(wd)[0] == truth).all() and observe.unsure_pixels(wd) is None
+    # The estimator's settings do not touch given masks: still cached.
+    other = recon_compose("recon", [f"input={src}", f"workdir={wd}", "observe.segment.window=9"])
+    assert not observe.run(other, wd).ran
     assert json.loads((wd / "observe.done.json").read_text())

@@ -10,12 +10,18 @@ phone clip), and ``dist-recon``'s ingest, poses and observe stages run with
 ``observe.masks=estimate``; the estimate is compared with the simulator's masks (IoU per view,
 at the ingested size). Resumable: a finished scene is read back from ``<work>/runs/<tag>/iou.json``.
 Writes ``<out>.md`` (means per preset and category, and overall) and ``<out>.json``.
+
+``--reconstruct``: each scene is also reconstructed twice, from the estimated masks (the same
+run, every stage after observe) and from the simulator's masks (``<tag>-true``), and the
+table gives both Chamfers x1000 and their ratio (the issue's target: at most 1.3x).
+``--jobs``: scenes side by side (one thread each).
 """
 from __future__ import annotations
 
 import argparse
 import json
 import time
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import cv2
@@ -24,7 +30,7 @@ from omegaconf import OmegaConf
 
 from ..formats import read_cameras, read_mask
 from ..priors.load import MODELS
-from .common import fmt, run_logged, tool
+from .common import fmt, median, run_logged, tool
 
 
 def one(scene_name: str, category: str, seed: int, cameras: str, work: Path) -> dict:
@@ -61,6 +67,36 @@ def one(scene_name: str, category: str, seed: int, cameras: str, work: Path) -> 
     return res
 
 
+def _fit(scene: Path, run: Path, category: str, masks: str, log: Path) -> dict:
+    """One whole ``dist-recon`` of ``scene`` with ``observe.masks=masks``: its figures."""
+    rc = run_logged([tool("dist-recon"), str(scene), f"prior={category}", f"workdir={run}", f"observe.masks={masks}",
+                     "threads=1"], log)
+    if rc or not (run / "report.json").exists():
+        return {"failed": f"dist-recon {masks}"}
+    rep = json.loads((run / "report.json").read_text())
+    return {"chamfer_x1000": rep["chamfer_x1000"], "chamfer_acc": rep["chamfer_acc_x1000"],
+            "chamfer_comp": rep["chamfer_comp_x1000"], "fit_iou": rep["stages"]["optimize"].get("mean_iou")}
+
+
+def reconstruct(res: dict, work: Path) -> dict:
+    """``res`` with the Chamfers of the fits from the estimated and the true masks (kept in
+    ``iou.json``, so a rerun reads them back)."""
+    if "mean_iou" not in res or "recon" in res:
+        return res
+    tag = res["tag"]
+    scene, log = work / "scenes" / tag, work / "logs" / f"{tag}.log"
+    est = _fit(scene, work / "runs" / tag, res["category"], "estimate", log)
+    true = _fit(scene, work / "runs" / f"{tag}-true", res["category"], "given", log)
+    res = {**res, "recon": {"estimated": est, "true": true}}
+    (work / "runs" / tag / "iou.json").write_text(json.dumps(res))
+    return res
+
+
+def _ratio(r: dict) -> float | None:
+    e, t = (r.get("recon", {}).get(k, {}).get("chamfer_x1000") for k in ("estimated", "true"))
+    return e / t if e is not None and t else None
+
+
 def table(rows: list[dict], args) -> str:
     ok = [r for r in rows if "mean_iou" in r]
     lines = ["# Estimated masks against the simulator's", "",
@@ -75,13 +111,33 @@ def table(rows: list[dict], args) -> str:
             if g:
                 lines.append(f"| {s} | {label} | {len(g)} | {fmt(np.mean([r['mean_iou'] for r in g]))} | "
                              f"{fmt(min(r['mean_iou'] for r in g))} | {fmt(min(r['min_iou'] for r in g))} |")
+    fits = [r for r in ok if _ratio(r) is not None]
+    if fits:
+        lines += ["", "Reconstructed (`--reconstruct`: every stage after observe, 150 steps) from the estimated "
+                      "and from the true masks: median Chamfer x1000 of the scenes, and the median of their ratios "
+                      "(target: at most 1.3).", "",
+                  "| preset | category | scenes | true masks | estimated | ratio of medians | median ratio | worst ratio |",
+                  "|---|---|---|---|---|---|---|---|"]
+        for s in args.scenes:
+            for label, cats in [(c, {c}) for c in args.categories] + [("**all**", set(args.categories))]:
+                g = [r for r in fits if r["scene"] == s and r["category"] in cats]
+                if g:
+                    ch = {k: median([r["recon"][k]["chamfer_x1000"] for r in g]) for k in ("true", "estimated")}
+                    ratios = [_ratio(r) for r in g]
+                    lines.append(f"| {s} | {label} | {len(g)} | {fmt(ch['true'])} | {fmt(ch['estimated'])} | "
+                                 f"{fmt(ch['estimated'] / ch['true'], 2)} | {fmt(median(ratios), 2)} | "
+                                 f"{fmt(max(ratios), 2)} |")
+        lines += ["", "| scene | masks IoU | true masks | estimated | ratio |", "|---|---|---|---|---|"]
+        lines += [f"| {r['tag']} | {fmt(r['mean_iou'])} | {fmt(r['recon']['true']['chamfer_x1000'])} | "
+                  f"{fmt(r['recon']['estimated']['chamfer_x1000'])} | {fmt(_ratio(r), 2)} |" for r in fits]
     if ok:
         lines += ["", f"All {len(ok)} scenes: mean IoU **{fmt(np.mean([r['mean_iou'] for r in ok]))}**, "
                       f"median observe stage {fmt(float(np.median([r['observe_seconds'] for r in ok])), 1)} s "
                       f"(one thread)."]
-    failed = [r for r in rows if "failed" in r]
+    failed = [(r["tag"], r["failed"]) for r in rows if "failed" in r]
+    failed += [(r["tag"], f["failed"]) for r in rows for f in r.get("recon", {}).values() if "failed" in f]
     if failed:
-        lines += ["", "Failed: " + ", ".join(f"{r['tag']} ({r['failed']})" for r in failed)]
+        lines += ["", "Failed: " + ", ".join(f"{tag} ({what})" for tag, what in failed)]
     return "\n".join(lines) + "\n"
 
 
@@ -93,15 +149,24 @@ def main(argv=None) -> None:
     ap.add_argument("--cameras", choices=["given", "intrinsics"], default="given")
     ap.add_argument("--out", default="docs/masks")
     ap.add_argument("--work", default="outputs/masks")
+    ap.add_argument("--reconstruct", action="store_true", help="also reconstruct from estimated and from true masks")
+    ap.add_argument("--jobs", type=int, default=1, help="scenes side by side (one thread each)")
     args = ap.parse_args(argv)
-    rows = []
+    cells = []
     for c in args.categories:
         seeds = list(OmegaConf.load(MODELS / c / "config.yaml").prior.source.test_seeds)
         seeds = list(range(seeds[0], seeds[1])) if len(seeds) == 2 else seeds  # a [start, stop) range
-        for s in args.scenes:
-            for seed in seeds[: args.n]:
-                rows.append(one(s, c, int(seed), args.cameras, Path(args.work)))
-                print(f"{rows[-1]['tag']}: {fmt(rows[-1].get('mean_iou'))}", flush=True)
+        cells += [(s, c, int(seed)) for s in args.scenes for seed in seeds[: args.n]]
+
+    def cell(job):
+        res = one(*job, args.cameras, Path(args.work))
+        res = reconstruct(res, Path(args.work)) if args.reconstruct else res
+        print(f"{res['tag']}: {fmt(res.get('mean_iou'))}"
+              + (f", Chamfer ratio {fmt(_ratio(res), 2)}" if _ratio(res) is not None else ""), flush=True)
+        return res
+
+    with ThreadPoolExecutor(max(1, args.jobs)) as pool:  # each cell runs its own processes
+        rows = list(pool.map(cell, cells))
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.with_suffix(".md").write_text(table(rows, args))

@@ -4,7 +4,8 @@
   that sees them): per heading hypothesis, the centre of the hull's bounding box in that
   hypothesis' canonical axes (as DeepSDF's normalisation centres a shape; a box in the
   world's arbitrary axes, COLMAP's for instance, is off-centre for a rotated object), scaled
-  so the canonical unit sphere holds the hull with DeepSDF's 1.03;
+  so the canonical unit sphere holds the hull with DeepSDF's 1.03 (estimated masks: their
+  unsure pixels, the gap down to the ground, count as object in the carve);
 - up: the direction perpendicular to the cameras' image x axes (cameras are held level),
   signed by their mean up;
 - heading: ``cfg.align.headings`` rotations about up, each scored by the silhouette IoU of
@@ -29,7 +30,7 @@ from ..formats import CAMERAS, Similarity, read_given_start, stage_cameras, writ
 from ..priors.load import decoder_mesh, load_prior
 from ..segment import nearest_point, view_votes
 from .contract import StageResult, cached, done_key, input_text, settings_hash
-from .observe import observations
+from .observe import observations, unsure_pixels
 from .lin import Raycaster
 from .views import masks_at, mesh_silhouettes, spread
 
@@ -126,7 +127,10 @@ def _align(cfg, workdir: Path) -> dict:
     if len(masks) < 2:
         raise InputError(cfg.input, f"the visual hull needs at least 2 views with masks, this input has {len(masks)} "
                                     f"(with the placement known: align.source=given)")
-    hull, voxel = visual_hull(cams, masks, cfg.align.hull_resolution)
+    unsure = unsure_pixels(workdir)
+    # Unsure pixels (estimated masks: the gap down to the ground) count as object in the carve,
+    # so that the hull and the similarity reach the ground, and as nothing in the IoU.
+    hull, voxel = visual_hull(cams, masks if unsure is None else masks | unsure, cfg.align.hull_resolution)
     up = up_direction(cams)
     R_up = dc.rotation_y_to(up)
 
@@ -141,12 +145,14 @@ def _align(cfg, workdir: Path) -> dict:
     small = cams.to(dtype=torch.float64)[torch.tensor(sel)]
     small = small.scaled(cfg.align.image_side / max(small.size))
     m = masks_at(masks[sel], small.size).numpy()
+    sure = None if unsure is None else ~masks_at(unsure[sel], small.size).numpy()
     hyps = []
 
     def score(theta: float) -> dict:
         R = R_up @ dc.so3_exp(torch.tensor([0.0, theta, 0.0], dtype=torch.float64)).numpy()
         centre, scale = _normalisation(hull, voxel, R)
-        iou = dc.iou(mesh_silhouettes(caster, small, scale, R, centre), m)
+        sil = mesh_silhouettes(caster, small, scale, R, centre)
+        iou = dc.iou(sil if sure is None else sil & sure, m)
         hyps.append({"heading_deg": round(math.degrees(theta) % 360, 2), "heading_rad": theta, "R": R.tolist(),
                      "t": centre.tolist(), "scale": scale, "iou": iou})
         return hyps[-1]

@@ -3,7 +3,8 @@
 Masks: PNG, nonzero = object (``observe.masks=none`` leaves them out: DIST on depth alone).
 Without masks/ (``observe.masks=auto``, the default) or with ``observe.masks=estimate`` they
 are estimated from the posed colour frames (``pipeline/segment.py``) and written to
-``observe/masks_estimated/`` with a contact sheet ``observe/masks_estimated.png``.
+``observe/masks_estimated/`` with a contact sheet ``observe/masks_estimated.png``; the pixels
+whose label is unsure (``segment.contact_gap``) go to ``observe/unsure.npy``.
 Depth: 16-bit PNG in millimetres (0 = missing) or ``.npy`` in metres (0 or NaN = missing).
 Both are matched to frames by file stem, must cover every frame and have the frames' source size, and are resampled (nearest) to the ingested size. Optional
 Where poses found lens distortion, both are undistorted (as the frames were) before the
@@ -16,10 +17,11 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from omegaconf import OmegaConf
 
 from .. import lens, segment
 from ..errors import InputError
-from ..formats import (CAMERAS, read_cameras, read_depth, read_frame, read_frame_index, read_mask, read_observations,
+from ..formats import (CAMERAS, read_cameras, read_depth, read_frame, read_frame_index, read_mask, read_observations, read_unsure,
                        write_mask, write_observations)
 from .contract import StageResult, cached, done_summary, input_text, settings_hash
 
@@ -96,16 +98,22 @@ def _estimate(cfg, workdir: Path, cams, progress) -> tuple[np.ndarray, dict]:
     pts = np.load(pts_file) if pts_file.exists() else None
     seg = segment.SegmentConfig(**{k: getattr(cfg.observe.segment, k) for k in segment.SegmentConfig.__dataclass_fields__})
     bar = (lambda i, n: progress(i, n, "estimating masks")) if progress else None  # noqa: E731
-    masks, info = segment.estimate_masks(frames, cams.Ks, cams.R, cams.t, pts, up_direction(cams.camera()), seg, bar)
+    masks, unsure, info = segment.estimate_masks(frames, cams.Ks, cams.R, cams.t, pts, up_direction(cams.camera()),
+                                                 seg, bar)
     out = workdir / "observe" / "masks_estimated"
     out.mkdir(parents=True, exist_ok=True)
     for n, m in zip(cams.names, masks):
         write_mask(out / f"{n}.png", m)
     picks = np.linspace(0, len(masks) - 1, min(6, len(masks))).round().astype(int)
-    sheet = [overlay(frames[i], masks[i], None) for i in picks]
+    sheet = []
+    for i in picks:  # the mask green, the unsure pixels (the fit leaves them to the prior) yellow
+        img = overlay(frames[i], masks[i], None)
+        img[unsure[i]] = (0.45 * img[unsure[i]] + 0.55 * np.array([0, 210, 255])).astype(np.uint8)
+        sheet.append(img)
     cv2.imwrite(str(workdir / "observe" / "masks_estimated.png"), np.concatenate(sheet, 1))
-    return masks, {"masks_source": "estimated", "ground_plane": info["ground_plane"] is not None,
-                   "object_radius": round(info["radius"] / info["camera_distance"], 3)}
+    return masks, unsure, {"masks_source": "estimated", "ground_plane": info["ground_plane"] is not None,
+                           "object_radius": round(info["radius"] / info["camera_distance"], 3),
+                           "unsure_fraction": round(info["unsure_fraction"], 4)}
 
 
 def _observe(cfg, frames: list[dict], mfiles, dfiles, size_src, size, workdir: Path, cams, source,
@@ -118,11 +126,11 @@ def _observe(cfg, frames: list[dict], mfiles, dfiles, size_src, size, workdir: P
     summary = {"masks": bool(mfiles) or source == "estimate", "depth": bool(dfiles)}
     maps = None if cams.distortion is None else lens.undistort_maps(cams.K, cams.distortion, size)
     fix = (lambda a, kind: a) if maps is None else (lambda a, kind: lens.undistort(a, maps, kind))  # noqa: E731
-    masks = depth = None
+    masks = depth = unsure = None
     if mfiles:
         masks = np.stack([fix(_mask(p, size_src, size), "mask") for p in _match(mfiles, frames, src / "masks")])
     elif source == "estimate":  # the frames are undistorted already
-        masks, more = _estimate(cfg, workdir, cams, progress)
+        masks, unsure, more = _estimate(cfg, workdir, cams, progress)
         summary.update(more)
     if masks is not None:
         summary["mask_fraction"] = round(float(masks.mean()), 4)
@@ -131,7 +139,7 @@ def _observe(cfg, frames: list[dict], mfiles, dfiles, size_src, size, workdir: P
                           for p in _match(dfiles, frames, src / "depth")])
         depth = sparsify(depth, cfg.observe.depth_keep, cfg.seed)
         summary["depth_pixels"] = int((depth > 0).sum())
-    write_observations(workdir, masks, depth)
+    write_observations(workdir, masks, depth, unsure)
     return summary
 
 
@@ -152,11 +160,21 @@ def run(cfg, workdir: Path, progress=None) -> StageResult:
     dfiles = _files(src / "depth", (".png", ".npy"))
     dist = None if cams.distortion is None else cams.distortion.tolist()
     seen = input_text(workdir, CAMERAS, "poses") if source == "estimate" else None  # the estimate's input
-    key = settings_hash(cfg.observe, source, seen, names, index.size, dist, {k: p.stat().st_mtime_ns for k, p in {**mfiles, **dfiles}.items()})
-    outputs = (["observe/masks.npy"] if source else []) + (["observe/depth.npy"] if dfiles else [])
+    # The estimator's settings only where it runs: tuning it leaves given masks' runs cached.
+    settings = {k: v for k, v in OmegaConf.to_container(OmegaConf.structured(cfg.observe), resolve=True).items()
+                if source == "estimate" or k != "segment"}
+    key = settings_hash(settings, source, seen, names, index.size, dist, {k: p.stat().st_mtime_ns for k, p in {**mfiles, **dfiles}.items()})
+    outputs = ((["observe/masks.npy"] if source else []) + (["observe/unsure.npy"] if source == "estimate" else [])
+               + (["observe/depth.npy"] if dfiles else []))
     return cached(workdir, NAME, key, outputs,
                   lambda: _observe(cfg, frames, mfiles, dfiles, index.source_size, index.size, workdir, cams, source,
                                    progress))
+
+
+def unsure_pixels(workdir: Path) -> np.ndarray | None:
+    """The pixels [N, H, W] bool whose mask label observe found unsure (estimated masks: the
+    gap between the object and the ground), or None."""
+    return read_unsure(workdir)
 
 
 def observations(workdir: Path) -> tuple[np.ndarray | None, np.ndarray | None]:

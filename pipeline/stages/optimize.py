@@ -48,7 +48,7 @@ from ..formats import (CAMERAS, REFINED_CAMERAS, Fit, Similarity, read_cameras, 
 from ..priors.load import load_prior
 from . import deepsdf, lin
 from .contract import StageResult, cached, input_text, settings_hash
-from .observe import observations
+from .observe import observations, unsure_pixels
 from .views import backdrop, masks_at, overlay, spread
 
 NAME = "optimize"
@@ -61,6 +61,19 @@ def outline_band(masks: np.ndarray, frac: float = 0.015) -> list[np.ndarray]:
     k = max(1, round(frac * max(masks.shape[1:])))
     kern = np.ones((2 * k + 1, 2 * k + 1), np.uint8)
     return [np.flatnonzero(cv2.dilate(m, kern) != cv2.erode(m, kern)) for m in (masks > 0.5).astype(np.uint8)]
+
+
+def ray_weights(pix: np.ndarray, n_pixels: int, parts: list[tuple[int, np.ndarray | None]]) -> np.ndarray:
+    """The weight [N] of each of ``pix`` [N], drawn from a mixture of ``parts`` (count, support:
+    that many draws uniform over those flat indices; None: every pixel), that makes a weighted
+    mean over the draws an unbiased estimate of the mean over all ``n_pixels``: 1 / (n_pixels
+    x the pixel's chance per draw). (Sparse depth, every point once, counts as drawn.)"""
+    total = sum(c for c, _ in parts)
+    dens = np.zeros(len(pix))
+    for c, support in parts:
+        if c:
+            dens += c / total * (1.0 if support is None else n_pixels / len(support) * np.isin(pix, support))
+    return 1 / dens
 
 
 def pixel_uv(pix: torch.Tensor, width: int) -> torch.Tensor:
@@ -90,6 +103,10 @@ class Problem:
         size = self.cams.size
         self.masks = None if masks is None else masks_at(masks, size).to(dev)
         self.full_masks = None if masks is None else torch.tensor(masks > 0.5, device=dev)
+        # Estimated masks' unsure pixels (the gap down to the ground) add nothing to the loss.
+        unsure = None if masks is None else unsure_pixels(workdir)
+        self.full_sure = None if unsure is None else torch.tensor(~unsure, device=dev)
+        self.sure = None if unsure is None else ~masks_at(unsure, size).to(dev)
         self.use_depth = depth is not None and self.poses_source != "colmap" and cfg.optim.w_depth > 0
         self.depth = self.full_depth = None
         if self.use_depth:
@@ -120,24 +137,30 @@ class Problem:
         dist = torch.cdist(C, C) + torch.eye(len(C), dtype=C.dtype, device=C.device) * 1e9
         self.partner = dist.argmin(1)
 
-    def sample(self, rng: np.random.Generator) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """The step's views [V] and pixel indices [V, N] (None: whole downsampled images)."""
+    def sample(self, rng: np.random.Generator) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+        """The step's views [V], pixel indices [V, N] (None: whole downsampled images) and,
+        with ``unbiased``, each ray's weight [V, N]: 1 / (HW x its pixel's chance per draw)."""
         o = self.cfg.optim
         views = torch.tensor(rng.choice(self.cams.B, min(o.views_per_step, self.cams.B), replace=False), device=self.dev)
         if not o.rays_per_view:
-            return views, None
+            return views, None, None
         H, W = self.full_cams.size
         n_band = round(o.rays_per_view * o.boundary_frac) if self.band is not None else 0
         n_depth = round(o.rays_per_view * o.depth_frac) if self.depth_pix is not None else 0
-        pix = []
+        pix, weight = [], []
         for v in views.tolist():
             band = self.band[v] if self.band is not None and len(self.band[v]) else np.arange(H * W)
             dp = self.depth_pix[v] if n_depth else np.zeros(0, np.int64)
             # Sparse depth: every point once; else a random draw (the uniform rays fill the rest).
             deep = dp if len(dp) <= n_depth else dp[rng.integers(0, len(dp), n_depth)]
-            uni = rng.integers(0, H * W, o.rays_per_view - n_band - len(deep))
-            pix.append(np.concatenate([uni, band[rng.integers(0, len(band), n_band)], deep]))
-        return views, torch.tensor(np.stack(pix), device=self.dev)
+            n_uni = o.rays_per_view - n_band - len(deep)
+            uni = rng.integers(0, H * W, n_uni)
+            p = np.concatenate([uni, band[rng.integers(0, len(band), n_band)], deep])
+            pix.append(p)
+            if o.unbiased:
+                weight.append(ray_weights(p, H * W, [(n_uni, None), (n_band, band), (len(deep), dp)]))
+        w = torch.tensor(np.stack(weight), dtype=torch.float32, device=self.dev) if weight else None
+        return views, torch.tensor(np.stack(pix), device=self.dev), w
 
     def field(self, code, sim):
         return dc.SimilarityField(self.prior.bind(code), sim)
@@ -151,13 +174,15 @@ class Problem:
         """cams[views], moved by the per-camera pose updates delta [B, 6] when refined."""
         return cams[views] if delta is None else cams[views].updated(delta[views].to(cams.K.dtype))
 
-    def loss(self, code, sim, views, pix=None, delta=None):
+    def loss(self, code, sim, views, pix=None, weight=None, delta=None):
         """Total loss, its terms, the IoU of the rendered pixels and the render.
         pix: flat pixel indices [V, N] of the full frames, or None for whole small images;
+        weight: the rays' weights [V, N] in the silhouette loss (``sample``), or None;
         delta: per-camera pose updates [B, 6] (``refine_cameras``) or None."""
         wf = self.field(code, sim)
         if pix is None:
             mask = None if self.masks is None else self.masks[views]
+            sure = None if self.sure is None else self.sure[views]
             out = self.render(wf, self.views(self.cams, views, delta), normals=False,
                               background=None if mask is None else ~mask)
             depth = None if self.depth is None else self.depth[views]
@@ -165,7 +190,7 @@ class Problem:
         else:
             uv = pixel_uv(pix, self.full_cams.size[1]).to(self.full_cams.K.dtype)
             take = lambda a: None if a is None else torch.gather(a[views].flatten(1), 1, pix)  # noqa: E731
-            mask, depth = take(self.full_masks), take(self.full_depth)
+            mask, depth, sure = take(self.full_masks), take(self.full_depth), take(self.full_sure)
             out = self.render(wf, self.views(self.full_cams, views, delta), uv=uv, normals=False,
                               background=None if mask is None else ~mask)
             rgb = self.full_rgb[views].flatten(1, 2)[torch.arange(len(views), device=pix.device)[:, None], pix] if self.use_photo else None
@@ -175,8 +200,9 @@ class Problem:
             # weight does not depend on the size of COLMAP's world. A miss costs its distance,
             # a false hit the margin plus its depth (render's ``background``).
             s = sim.scale.detach()
+            w = sure if weight is None else weight if sure is None else weight * sure
             terms["silhouette"] = self.cfg.optim.w_sil * losses.silhouette_loss(
-                out, mask, margin=1e-2 * s, miss_weight=self.cfg.optim.w_miss) / s
+                out, mask, margin=1e-2 * s, miss_weight=self.cfg.optim.w_miss, weight=w) / s
         if depth is not None:
             terms["depth"] = self.cfg.optim.w_depth * losses.depth_loss(out, depth)
         if self.use_photo:
@@ -193,7 +219,7 @@ class Problem:
             terms["photo"] = self.cfg.optim.w_photo * losses.warp_loss(out, cam2c, rgb, img2, depth2)
         if delta is not None:  # pose updates stay small: SfM is right up to noise
             terms["cameras"] = self.cfg.optim.w_cam * delta.pow(2).sum(1).mean()
-        iou = dc.iou(out.hit, mask) if mask is not None else float("nan")
+        iou = float("nan") if mask is None else dc.iou(out.hit if sure is None else out.hit & sure, mask)
         return sum(terms.values()), terms, iou, out
 
 
@@ -270,6 +296,8 @@ def view_overlaps(prob: "Problem", code, sim, delta, views, chunk: int = 8) -> t
         wf = prob.field(code, sim)
         for c in torch.as_tensor(views, device=prob.dev).split(chunk):
             hit = prob.render(wf, prob.views(prob.cams, c, delta), silhouette=False, normals=False).hit.flatten(1)
+            if prob.sure is not None:
+                hit = hit & prob.sure[c].flatten(1)
             m = prob.masks[c].flatten(1)
             inter.append((hit & m).sum(1))
             union.append((hit | m).sum(1))
