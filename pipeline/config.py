@@ -93,7 +93,7 @@ class OptimConfig:
     depth_frac: float = 0.25  # and from the pixels with depth (all of them when fewer: sparse depth)
     # The silhouette loss weighs each ray by 1 / (its pixel's chance of being drawn): the mean
     # over the whole frame, as with uniform rays, however many the band takes.
-    unbiased: bool = False
+    unbiased: bool = True
     image_side: int = 64  # whole-image mode, the final IoU and the previews
     lr_code: float = 0.01
     lr_sim: float = 0.003  # chair 10000, true cameras: 0.001 left 0.016 of translation error (z), 0.003 0.005
