@@ -15,7 +15,7 @@ import dist_core as dc
 from pipeline import segment
 from pipeline.config import compose as recon_compose
 from pipeline.errors import InputError
-from pipeline.formats import read_cameras, read_mask
+from pipeline.formats import read_cameras, read_mask, read_unsure
 from pipeline.sim.config import compose
 from pipeline.sim.runner import run
 from pipeline.stages import ingest, observe, poses
@@ -177,7 +177,7 @@ def test_estimated_masks_match_the_true_ones(chair, tmp_path):
     assert np.mean(iou) >= 0.85, iou
     assert len(list((wd / "observe" / "masks_estimated").glob("*.png"))) == len(names)
     assert cv2.imread(str(wd / "observe" / "masks_estimated.png")) is not None
-    unsure = observe.unsure_pixels(wd)  # the gap to the ground: background by the masks, not object
+    unsure = read_unsure(wd)  # the gap to the ground: background by the masks, not object
     assert unsure.shape == masks.shape and not (unsure & masks).any()
     assert res.summary["unsure_fraction"] == round(float(unsure.mean()), 4)
     # A rerun keeps them; given masks, when they appear, replace them (and no pixel is unsure).
@@ -185,7 +185,7 @@ def test_estimated_masks_match_the_true_ones(chair, tmp_path):
     shutil.copytree(chair / "masks", src / "masks")
     res = observe.run(cfg, wd)
     assert res.ran and "masks_source" not in res.summary
-    assert (observe.observations(wd)[0] == truth).all() and observe.unsure_pixels(wd) is None
+    assert (observe.observations(wd)[0] == truth).all() and read_unsure(wd) is None
     # The estimator's settings do not touch given masks: still cached.
     other = recon_compose("recon", [f"input={src}", f"workdir={wd}", "observe.segment.window=9"])
     assert not observe.run(other, wd).ran

@@ -97,6 +97,16 @@ def _ratio(r: dict) -> float | None:
     return e / t if e is not None and t else None
 
 
+def _groups(rows: list[dict], args):
+    """(preset, label, rows) per preset: one group per category, then the preset's scenes of
+    every category (``**all**``: what the targets ask); empty groups left out."""
+    for s in args.scenes:
+        for label, cats in [(c, {c}) for c in args.categories] + [("**all**", set(args.categories))]:
+            g = [r for r in rows if r["scene"] == s and r["category"] in cats]
+            if g:
+                yield s, label, g
+
+
 def table(rows: list[dict], args) -> str:
     ok = [r for r in rows if "mean_iou" in r]
     lines = ["# Estimated masks against the simulator's", "",
@@ -104,13 +114,9 @@ def table(rows: list[dict], args) -> str:
              f"{' '.join(args.categories)} --n {args.n} --cameras {args.cameras}`", "",
              "Mean over views of the IoU with the true mask, per scene, then the mean of the scenes.", "",
              "| preset | category | scenes | mean IoU | worst scene | worst view |", "|---|---|---|---|---|---|"]
-    for s in args.scenes:
-        # one row per category, then the preset's mean over all its scenes (what the target asks)
-        for label, cats in [(c, {c}) for c in args.categories] + [("**all**", set(args.categories))]:
-            g = [r for r in ok if r["scene"] == s and r["category"] in cats]
-            if g:
-                lines.append(f"| {s} | {label} | {len(g)} | {fmt(np.mean([r['mean_iou'] for r in g]))} | "
-                             f"{fmt(min(r['mean_iou'] for r in g))} | {fmt(min(r['min_iou'] for r in g))} |")
+    for s, label, g in _groups(ok, args):
+        lines.append(f"| {s} | {label} | {len(g)} | {fmt(np.mean([r['mean_iou'] for r in g]))} | "
+                     f"{fmt(min(r['mean_iou'] for r in g))} | {fmt(min(r['min_iou'] for r in g))} |")
     fits = [r for r in ok if _ratio(r) is not None]
     if fits:
         lines += ["", "Reconstructed (`--reconstruct`: every stage after observe, 150 steps) from the estimated "
@@ -118,15 +124,11 @@ def table(rows: list[dict], args) -> str:
                       "(target: at most 1.3).", "",
                   "| preset | category | scenes | true masks | estimated | ratio of medians | median ratio | worst ratio |",
                   "|---|---|---|---|---|---|---|---|"]
-        for s in args.scenes:
-            for label, cats in [(c, {c}) for c in args.categories] + [("**all**", set(args.categories))]:
-                g = [r for r in fits if r["scene"] == s and r["category"] in cats]
-                if g:
-                    ch = {k: median([r["recon"][k]["chamfer_x1000"] for r in g]) for k in ("true", "estimated")}
-                    ratios = [_ratio(r) for r in g]
-                    lines.append(f"| {s} | {label} | {len(g)} | {fmt(ch['true'])} | {fmt(ch['estimated'])} | "
-                                 f"{fmt(ch['estimated'] / ch['true'], 2)} | {fmt(median(ratios), 2)} | "
-                                 f"{fmt(max(ratios), 2)} |")
+        for s, label, g in _groups(fits, args):
+            ch = {k: median([r["recon"][k]["chamfer_x1000"] for r in g]) for k in ("true", "estimated")}
+            ratios = [_ratio(r) for r in g]
+            lines.append(f"| {s} | {label} | {len(g)} | {fmt(ch['true'])} | {fmt(ch['estimated'])} | "
+                         f"{fmt(ch['estimated'] / ch['true'], 2)} | {fmt(median(ratios), 2)} | {fmt(max(ratios), 2)} |")
         lines += ["", "| scene | masks IoU | true masks | estimated | ratio |", "|---|---|---|---|---|"]
         lines += [f"| {r['tag']} | {fmt(r['mean_iou'])} | {fmt(r['recon']['true']['chamfer_x1000'])} | "
                   f"{fmt(r['recon']['estimated']['chamfer_x1000'])} | {fmt(_ratio(r), 2)} |" for r in fits]

@@ -26,11 +26,11 @@ import dist_core as dc
 
 from ..config import torch_device
 from ..errors import InputError
-from ..formats import CAMERAS, Similarity, read_given_start, stage_cameras, write_init
+from ..formats import CAMERAS, Similarity, read_given_start, read_unsure, stage_cameras, write_init
 from ..priors.load import decoder_mesh, load_prior
 from ..segment import nearest_point, view_votes
 from .contract import StageResult, cached, done_key, input_text, settings_hash
-from .observe import observations, unsure_pixels
+from .observe import observations
 from .lin import Raycaster
 from .views import masks_at, mesh_silhouettes, spread
 
@@ -127,7 +127,7 @@ def _align(cfg, workdir: Path) -> dict:
     if len(masks) < 2:
         raise InputError(cfg.input, f"the visual hull needs at least 2 views with masks, this input has {len(masks)} "
                                     f"(with the placement known: align.source=given)")
-    unsure = unsure_pixels(workdir)
+    unsure = read_unsure(workdir)
     # Unsure pixels (estimated masks: the gap down to the ground) count as object in the carve,
     # so that the hull and the similarity reach the ground, and as nothing in the IoU.
     hull, voxel = visual_hull(cams, masks if unsure is None else masks | unsure, cfg.align.hull_resolution)

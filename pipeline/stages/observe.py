@@ -21,7 +21,7 @@ from omegaconf import OmegaConf
 
 from .. import lens, segment
 from ..errors import InputError
-from ..formats import (CAMERAS, read_cameras, read_depth, read_frame, read_frame_index, read_mask, read_observations, read_unsure,
+from ..formats import (CAMERAS, read_cameras, read_depth, read_frame, read_frame_index, read_mask, read_observations,
                        write_mask, write_observations)
 from .contract import StageResult, cached, done_summary, input_text, settings_hash
 
@@ -169,12 +169,6 @@ def run(cfg, workdir: Path, progress=None) -> StageResult:
     return cached(workdir, NAME, key, outputs,
                   lambda: _observe(cfg, frames, mfiles, dfiles, index.source_size, index.size, workdir, cams, source,
                                    progress))
-
-
-def unsure_pixels(workdir: Path) -> np.ndarray | None:
-    """The pixels [N, H, W] bool whose mask label observe found unsure (estimated masks: the
-    gap between the object and the ground), or None."""
-    return read_unsure(workdir)
 
 
 def observations(workdir: Path) -> tuple[np.ndarray | None, np.ndarray | None]:

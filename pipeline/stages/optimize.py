@@ -44,11 +44,11 @@ from dist_core import losses
 from ..config import torch_device
 from ..errors import InputError
 from ..formats import (CAMERAS, REFINED_CAMERAS, Fit, Similarity, read_cameras, read_frame, read_frame_index, read_init,
-                       write_cameras, write_fit_log, write_result)
+                       read_unsure, write_cameras, write_fit_log, write_result)
 from ..priors.load import load_prior
 from . import deepsdf, lin
 from .contract import StageResult, cached, input_text, settings_hash
-from .observe import observations, unsure_pixels
+from .observe import observations
 from .views import backdrop, masks_at, overlay, spread
 
 NAME = "optimize"
@@ -104,7 +104,7 @@ class Problem:
         self.masks = None if masks is None else masks_at(masks, size).to(dev)
         self.full_masks = None if masks is None else torch.tensor(masks > 0.5, device=dev)
         # Estimated masks' unsure pixels (the gap down to the ground) add nothing to the loss.
-        unsure = None if masks is None else unsure_pixels(workdir)
+        unsure = None if masks is None else read_unsure(workdir)
         self.full_sure = None if unsure is None else torch.tensor(~unsure, device=dev)
         self.sure = None if unsure is None else ~masks_at(unsure, size).to(dev)
         self.use_depth = depth is not None and self.poses_source != "colmap" and cfg.optim.w_depth > 0
