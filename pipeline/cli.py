@@ -176,6 +176,16 @@ def _name_jobs_by_what_varies(overrides: list[str]) -> str:
     return f"hydra.job.config.override_dirname.exclude_keys=[{','.join(fixed)}]"
 
 
+def _run_dir_is_workdir(overrides: list[str]) -> list[str]:
+    """``hydra.run.dir`` set to a given ``workdir=``, so that Hydra's own files (``.hydra/``,
+    ``cli.log``) go there too instead of into an ``outputs/<input name>`` the run never uses.
+    A value holding "$" is left alone: Hydra would read it as an interpolation."""
+    given = [o.split("=", 1)[1] for o in overrides if o.startswith("workdir=")]
+    if not given or "$" in given[-1] or any(o.startswith("hydra.run.dir=") for o in overrides):
+        return []
+    return [f"hydra.run.dir={given[-1]}"]
+
+
 def main() -> None:
     argv = sys.argv[1:]
     if not argv or argv[0] in ("-h", "--help"):
@@ -194,6 +204,7 @@ def main() -> None:
         argv.append(_name_jobs_by_what_varies(argv[len(sweep):]))
     else:
         check_config(argv)
+        argv += _run_dir_is_workdir(argv)
     sys.argv = [sys.argv[0]] + argv
     try:
         _app()

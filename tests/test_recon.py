@@ -20,11 +20,11 @@ FAST = ["optim.iters=6", "optim.image_side=48", "align.headings=2", "align.refin
         "export.overlays=1", "ingest.max_frames=8", "evaluate.n_points=3000"]
 
 
-def _cli(*args, timeout=300):
+def _cli(*args, timeout=300, cwd=None):
     # One torch thread a run: the suite runs two workers on two cores, and spinning
     # intra-op threads slow down many times under contention.
     return subprocess.run([str(BIN / "dist-recon"), *map(str, args), "threads=1"], capture_output=True, text=True,
-                          timeout=timeout)
+                          timeout=timeout, cwd=cwd)
 
 
 @pytest.fixture(scope="module")
@@ -139,6 +139,12 @@ def test_bad_input_gets_one_line_and_exit_code_2(scene, tmp_path):
     _expect_error([empty, P, f"workdir={tmp_path / 'w0'}"], "no video file")
     (empty / "images").mkdir()
     _expect_error([empty, P, f"workdir={tmp_path / 'w1'}"], "no .png or .jpg frames")
+    # A given work dir holds Hydra's own files too: nothing lands in ./outputs/<input name>.
+    cwd = tmp_path / "cwd"
+    cwd.mkdir()
+    r = _cli(empty, P, f"workdir={tmp_path / 'w1b'}", cwd=cwd)
+    assert r.returncode == 2 and "no .png or .jpg frames" in r.stderr, r.stderr
+    assert (tmp_path / "w1b" / ".hydra").is_dir() and not (cwd / "outputs").exists()
     bad_video = tmp_path / "badvideo"
     bad_video.mkdir()
     (bad_video / "clip.mp4").write_bytes(b"not a video at all")
