@@ -88,7 +88,10 @@ class AlignConfig:
 class OptimConfig:
     iters: int = 150
     views_per_step: int = 4
-    rays_per_view: int = 2048  # pixels of the full frames per view and step; 0: whole images at image_side
+    # Pixels of the full frames per view and step; 0: whole images at image_side. With the
+    # unbiased weights 1,024 fit the demo as well as 2,048 (Chamfer x1000 0.846 / 0.847 against
+    # 0.841) in 0.60x the time: docs/reconstruction.md, the fit's budget.
+    rays_per_view: int = 1024
     boundary_frac: float = 0.5  # of those, drawn from a band around the mask outline
     depth_frac: float = 0.25  # and from the pixels with depth (all of them when fewer: sparse depth)
     # The silhouette loss weighs each ray by 1 / (its pixel's chance of being drawn): the mean

@@ -11,7 +11,7 @@ Each step renders ``views_per_step`` random views with the ``optim.tracer`` sett
 around the mask's outline (where the silhouette loss lives; thin parts such as chair legs
 vanish in a downsampled image) and, with depth, ``depth_frac`` of them from the pixels with
 depth (every one when fewer: 20 points of a 320x240 frame would otherwise reach a step of
-2,048 uniform rays 0.5 times on average), or, with ``rays_per_view: 0``, whole images resized to
+1,024 uniform rays 0.27 times on average), or, with ``rays_per_view: 0``, whole images resized to
 ``image_side``. With ``refine_cameras`` each camera also gets a pose update (rotation,
 translation in its own frame; ``lr_cam``, kept small by ``w_cam``), and the refined cameras
 go to ``optim/cameras.json``. The start code is the aligned mean code or, with
