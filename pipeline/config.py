@@ -86,11 +86,11 @@ class AlignConfig:
 
 @dataclass
 class OptimConfig:
-    iters: int = 150
+    iters: int = 200  # with 1,024 rays a view: the demo 0.648 against 0.841 (2,048 x 150) in 0.8x the time
     views_per_step: int = 4
     # Pixels of the full frames per view and step; 0: whole images at image_side. With the
-    # unbiased weights 1,024 fit the demo as well as 2,048 (Chamfer x1000 0.846 / 0.847 against
-    # 0.841) in 0.60x the time: docs/reconstruction.md, the fit's budget.
+    # unbiased weights steps buy more than rays: docs/reconstruction.md, "Fewer rays once
+    # they are weighted".
     rays_per_view: int = 1024
     boundary_frac: float = 0.5  # of those, drawn from a band around the mask outline
     depth_frac: float = 0.25  # and from the pixels with depth (all of them when fewer: sparse depth)

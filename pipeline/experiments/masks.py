@@ -119,7 +119,7 @@ def table(rows: list[dict], args) -> str:
                      f"{fmt(min(r['mean_iou'] for r in g))} | {fmt(min(r['min_iou'] for r in g))} |")
     fits = [r for r in ok if _ratio(r) is not None]
     if fits:
-        lines += ["", "Reconstructed (`--reconstruct`: every stage after observe, 150 steps) from the estimated "
+        lines += ["", "Reconstructed (`--reconstruct`: every stage after observe, with dist-recon's defaults) from the estimated "
                       "and from the true masks: median Chamfer x1000 of the scenes, and the median of their ratios "
                       "(target: at most 1.3).", "",
                   "| preset | category | scenes | true masks | estimated | ratio of medians | median ratio | worst ratio |",
