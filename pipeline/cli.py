@@ -179,11 +179,24 @@ def _name_jobs_by_what_varies(overrides: list[str]) -> str:
 def _run_dir_is_workdir(overrides: list[str]) -> list[str]:
     """``hydra.run.dir`` set to a given ``workdir=``, so that Hydra's own files (``.hydra/``,
     ``cli.log``) go there too instead of into an ``outputs/<input name>`` the run never uses.
-    A value holding "$" is left alone: Hydra would read it as an interpolation."""
-    given = [o.split("=", 1)[1] for o in overrides if o.startswith("workdir=")]
-    if not given or "$" in given[-1] or any(o.startswith("hydra.run.dir=") for o in overrides):
+    Left alone where Hydra could not make that folder (a file there, no permission: the run's
+    own check then says so in one line) or where the value holds "$" (an interpolation)."""
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    given = [o for o in overrides if o.startswith("workdir=")]
+    if not given or any(o.startswith("hydra.run.dir=") for o in overrides):
         return []
-    return [f"hydra.run.dir={given[-1]}"]
+    try:
+        value = OverridesParser.create().parse_override(given[-1]).value()
+    except HydraException:
+        return []  # check_config has reported it already
+    if not isinstance(value, str) or "$" in value:
+        return []
+    try:
+        Path(value).mkdir(parents=True, exist_ok=True)
+    except OSError:
+        return []
+    return [f"hydra.run.dir={hydra_quote(value)}"]
 
 
 def main() -> None:
