@@ -7,7 +7,7 @@ Pure torch: no file IO beyond checkpoints, no configs, no printing.
     cams = dc.Camera.look_at(eye, target, up, K, size=(H, W))
     out = dc.render(field, cams, dc.TracerConfig.preset("dist"))
 """
-from . import analytic, camera, decoder, field, losses, meshing, meshops, metrics, precision, rays, renderer, tracer
+from . import analytic, camera, decoder, field, losses, meshing, meshops, metrics, occupancy, precision, rays, renderer, tracer
 from .camera import Camera, Sim3, SimilarityField, rotation_y_to, so3_exp, so3_log
 from .decoder import Decoder, DecoderSpec
 from .field import Field, QueryCounter
@@ -23,6 +23,6 @@ __all__ = [
     "SimilarityField", "StepConfig", "TracerConfig", "bf16_supported", "chamfer", "chamfer_meshes", "chamfer_parts",
     "export_mesh", "iou", "marching_cubes", "ray_sphere", "render", "rotation_y_to", "sample_surface",
     "so3_exp", "so3_log", "trace",
-    "analytic", "camera", "decoder", "field", "losses", "meshing", "meshops", "metrics", "precision", "rays",
+    "analytic", "camera", "decoder", "field", "losses", "meshing", "meshops", "metrics", "occupancy", "precision", "rays",
     "renderer", "tracer",
 ]

@@ -17,6 +17,9 @@ step (see ``renderer.py``). Per-ray logic, shared by all schedules:
 Schedules: ``naive`` loops over rays in Python (a reference and the ablation's first row);
 otherwise all rays advance together, ``dynamic`` evaluates only rays still marching, and
 coarse-to-fine marches at image scales (e.g. 4, 2, 1) and splits each ray into its 2x2 children.
+Rays that are not coarse-to-fine (scattered pixels, plain schedules) can skip empty space:
+``skip_cells`` builds an occupancy grid of the bounding sphere from the field (``occupancy``)
+and each ray marches only the stretch where it meets cells that may hold surface.
 """
 from __future__ import annotations
 
@@ -26,6 +29,7 @@ from typing import Self
 
 import torch
 
+from . import occupancy
 from .field import QueryCounter, marching
 from .precision import bf16_supported
 from .rays import ray_sphere
@@ -53,6 +57,11 @@ class MarchConfig:
     finish_steps: int = 25  # float32 steps after a bf16 march
     finish_secant: bool = False  # aim those steps past the root their last two samples predict
     chunk: int = 1 << 16  # points per field call in the march
+    # Empty-space skipping (``occupancy``): cells per axis of a grid over the bounding sphere's
+    # cube, built from the field each trace; 0: off. A cell is proven empty by one query under
+    # the slope bound ``skip_lipschitz`` (the march's own steps assume 1).
+    skip_cells: int = 0
+    skip_lipschitz: float = 1.0
 
     @classmethod
     def preset(cls, name: str, **overrides) -> Self:
@@ -111,6 +120,7 @@ class TraceResult:
     buf_f: torch.Tensor | None  # [N, K] their |f|; inf marks unused slots
     queries: int
     steps: int
+    unskipped: int = 0  # rays marched again without the occupancy grid (its bound failed)
 
 
 def resolve_march_dtype(cfg: MarchConfig, device: torch.device) -> torch.dtype:
@@ -152,6 +162,7 @@ class _Rays:
         self.abs_min = torch.full((N,), math.inf, **f32)
         self.f_min = torch.zeros(N, **f32)
         self.own_min = torch.zeros(N, dtype=torch.bool, device=dev)
+        self.skipped = torch.zeros(N, dtype=torch.bool, device=dev)  # starts past its entry by the grid
         # Coarse-to-fine: the child rays of this ray are free of surface up to t_cs (see
         # _step); lat is their angular offset from this ray, None at the finest scale.
         self.t_cs = t_start.clone()
@@ -161,7 +172,7 @@ class _Rays:
         self.buf_f = torch.full((N, K), math.inf, **f32) if K else None
 
     FIELDS = ("o", "d", "t", "t_entry", "t_far", "status", "s0", "first", "clip_start", "has_lo", "t_lo", "f_lo",
-              "bracket", "t_hi", "f_hi", "side", "safe", "gap", "pending", "t_min", "abs_min", "f_min", "own_min", "buf_t", "buf_f",
+              "bracket", "t_hi", "f_hi", "side", "safe", "gap", "pending", "t_min", "abs_min", "f_min", "own_min", "skipped", "buf_t", "buf_f",
               "t_cs", "lat")
 
     def take(self, idx):
@@ -355,9 +366,16 @@ def trace(field, cams, cfg: MarchConfig, uv: torch.Tensor | None = None, buffer:
     mdtype = resolve_march_dtype(cfg, cams.R.device)
     with torch.no_grad():
         F = QueryCounter(marching(field, mdtype), cfg.chunk)
+        thr = _march_threshold(cfg, mdtype)
+        grid = None
         if uv is None and len(cfg.c2f_scales) > 1 and not cfg.naive:
+            # Not skipped: the coarse rays share the far steps already (skipping them cost a
+            # 512 px frame 32% more queries: the children lose their parents' free stretch).
             S, steps = _trace_c2f(F, cams, cfg, buffer, mdtype)
         else:
+            if cfg.skip_cells and not cfg.naive:
+                grid = occupancy.build(F, cfg.skip_cells, cfg.bound_radius, cfg.bound_center, cfg.clamp, thr,
+                                       cfg.skip_lipschitz, cams.R.device)
             if uv is None:
                 uv = cams.pixel_grid().reshape(1, -1, 2).expand(cams.B, -1, -1)
             o, d, _ = (a.detach() for a in cams.rays(uv))
@@ -365,11 +383,50 @@ def trace(field, cams, cfg: MarchConfig, uv: torch.Tensor | None = None, buffer:
             if cfg.naive:
                 return _trace_naive(F, o, d, cfg, buffer)
             S = _root_rays(o, d, cfg, buffer)
-            steps = _march(S, F, cfg, cfg.max_steps, _march_threshold(cfg, mdtype), cfg.dynamic)
+            _skip(S, grid)
+            steps = _march(S, F, cfg, cfg.max_steps, thr, cfg.dynamic)
+        unskipped = _unskip(S, F, cfg, thr) if grid is not None else 0
         if mdtype != torch.float32:
             steps += _polish(S, field, F, cfg)
         _finish_state(S)
-        return TraceResult(S.t, S.status == HIT, S.t_min, S.abs_min, S.f_min, S.own_min, S.buf_t, S.buf_f, F.n, steps)
+        return TraceResult(S.t, S.status == HIT, S.t_min, S.abs_min, S.f_min, S.own_min, S.buf_t, S.buf_f, F.n, steps,
+                           unskipped)
+
+
+def _skip(S: _Rays, grid) -> None:
+    """Move the active rays of S to the stretch the occupancy grid leaves them (in place):
+    start before their first cell that may hold surface, escape after their last; a ray
+    with none is a miss, its closest approach stood in by the sample of smallest |f|."""
+    if grid is None:
+        return
+    a = (S.status == ACTIVE).nonzero()[:, 0]
+    if a.numel() == 0:
+        return
+    t = S.t[a]
+    ts, te, empty, low = occupancy.intervals(grid, S.o[a], S.d[a], t, S.t_far[a])
+    S.skipped[a] = (ts > t) & ~empty
+    S.t[a] = torch.where(empty, t, ts)
+    S.t_far[a] = torch.where(empty, S.t_far[a], te)
+    gone = a[empty]
+    S.status[gone] = MISS
+    S.t_min[gone] = low[empty]
+
+
+def _unskip(S: _Rays, F: QueryCounter, cfg: MarchConfig, threshold: float) -> int:
+    """March again, from the bounding sphere and without the grid, every ray whose first
+    value after a skip was inside the object: the grid's slope bound failed there, or the
+    camera is inside the object (then the march from inside finds the same exit).
+    Returns how many rays that was."""
+    bad = (S.skipped & (S.s0 < 0)).nonzero()[:, 0]
+    if bad.numel() == 0:
+        return 0
+    R = _root_rays(S.o[bad], S.d[bad], cfg, S.K)
+    _march(R, F, cfg, cfg.max_steps, threshold, True)
+    for k in _Rays.FIELDS:
+        v = getattr(R, k)
+        if v is not None and k not in ("o", "d", "lat"):
+            getattr(S, k)[bad] = v
+    return int(bad.numel())
 
 
 def _march_threshold(cfg: MarchConfig, mdtype) -> float:

@@ -33,9 +33,14 @@ class TracerSection:
     preset: str = "fast"
     gradient: str = "implicit"
     interior_samples: int = 32  # samples along a false hit's ray for its deepest f (silhouette loss)
+    # Empty-space skipping for scattered rays (dist_core.occupancy): cells per axis of the
+    # bounding sphere's occupancy grid, built each step; 0: off. The demo's optimize stage
+    # 64.0 -> 60.2 s at the same Chamfer (docs/performance.md, "Empty-space skipping").
+    skip_cells: int = 24
 
     def build(self) -> dc.TracerConfig:
-        return dc.TracerConfig.preset(self.preset, gradient=self.gradient, interior_samples=self.interior_samples)
+        return dc.TracerConfig.preset(self.preset, gradient=self.gradient, interior_samples=self.interior_samples,
+                                      skip_cells=self.skip_cells)
 
 
 @dataclass

@@ -58,11 +58,12 @@ def test_renderer_bench_rows_selects_rows_by_name_or_preset(tmp_path):
     assert bench.main(["renderer", "--prior", str(tmp_path / "prior"), "--rows", "nope", "--out", str(out)]) == 2
 
 
-def test_backward_bench_times_the_three_passes(tmp_path):
+def test_backward_bench_times_the_four_passes(tmp_path):
     out = _bench(tmp_path, "backward")
     rows = list(csv.DictReader(open(out / "backward.csv")))
-    passes, parts = rows[:3], {r["pass"].removeprefix("part: "): r for r in rows[3:]}
-    assert [r["pass"] for r in passes] == ["forward (no graph)", "forward (graph)", "forward + backward"]
+    passes, parts = rows[:4], {r["pass"].removeprefix("part: "): r for r in rows[4:]}
+    assert [r["pass"] for r in passes] == ["forward (no graph)", "forward (graph)", "forward + backward",
+                                           f"forward + backward, {bench.SKIP_CELLS}^3 grid"]
     assert all(int(r["rays"]) == 4 * bench.RAYS_PER_VIEW and float(r["seconds_median"]) > 0 for r in passes)
     assert float(rows[0]["vs_forward"]) == 1.0
     # The breakdown: every query of the forward with its graph is in exactly one part.

@@ -23,10 +23,11 @@ the field queries, the seconds of a forward and backward pass (median), and the 
 pixels that are background hits.
 
 ``backward`` prices the gradient of the optimisation's render (``optimize``'s ``Problem.loss``):
-4 views, 2,048 pixels each (half of them in a band around the mask's outline), the ``fast``
+4 views, 1,024 pixels each (half of them in a band around the mask's outline), the ``fast``
 preset with the implicit gradient, silhouette (``background=``) and depth losses, gradients to
 the code and a similarity; the seconds of the forward alone (no graph), of the forward with
-its graph, and of forward plus backward, side by side.
+its graph, of forward plus backward, and of forward plus backward with optimize's occupancy
+grid (empty-space skipping, ``dist_core.occupancy``), side by side.
 
 ``meshing`` prices marching cubes of the scene's bf16 marching copy (as the export stage
 meshes a prior: ``lipschitz=2, trust=0.1``) at 256^3 and 128^3: the dense grid and the sparse one, their
@@ -36,6 +37,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import os
 import statistics
 import sys
@@ -279,7 +281,8 @@ def _write_table(out: Path, name: str, rows: list[dict], title: str, header: lis
     say(f"wrote {out / name}.csv, {name}.md")
 
 
-RAYS_PER_VIEW, BACKWARD_VIEWS = 2048, (0, 1, 2, 3)  # optimize's defaults: 4 views x 2,048 pixels
+RAYS_PER_VIEW, BACKWARD_VIEWS = 1024, (0, 1, 2, 3)  # optimize's defaults: 4 views x 1,024 pixels
+SKIP_CELLS = 24  # optimize's occupancy grid (optim.tracer.skip_cells)
 
 
 def backward_rows(field, size: int, repeats: int, seed: int = 0) -> list[dict]:
@@ -310,18 +313,22 @@ def backward_rows(field, size: int, repeats: int, seed: int = 0) -> list[dict]:
     code = field.code.detach().clone().requires_grad_(True)
     params = [code, *(torch.zeros(3, requires_grad=True) for _ in range(2))]
 
-    def step(grad: bool):
+    skip = dataclasses.replace(cfg, skip_cells=SKIP_CELLS)
+
+    def step(grad: bool, c=cfg):
         w, t = params[1], params[2]
         sim = dc.Sim3(torch.zeros(1), w, t) if grad else dc.Sim3.identity()
         wf = dc.SimilarityField(dec.bind(code), sim)
         with torch.set_grad_enabled(grad):
-            out = dc.render(wf, cams, wf.bounded(cfg), uv=uv, normals=False, background=~mask_s)
+            out = dc.render(wf, cams, wf.bounded(c), uv=uv, normals=False, background=~mask_s)
             loss = losses.silhouette_loss(out, mask_s) + losses.depth_loss(out, depth_s)
         return out, loss
 
     kinds = [("forward (no graph)", lambda: step(False)),
              ("forward (graph)", lambda: step(True)),
-             ("forward + backward", lambda: torch.autograd.grad(step(True)[1], params, allow_unused=True))]
+             ("forward + backward", lambda: torch.autograd.grad(step(True)[1], params, allow_unused=True)),
+             (f"forward + backward, {SKIP_CELLS}^3 grid",
+              lambda: torch.autograd.grad(step(True, skip)[1], params, allow_unused=True))]
     step(True)  # warm-up, untimed
     times = {k: [] for k, _ in kinds}
     for _ in range(repeats):  # interleaved: the rows see the same machine load
@@ -344,12 +351,14 @@ def backward_rows(field, size: int, repeats: int, seed: int = 0) -> list[dict]:
         split.setdefault("losses", []).append((0, t1 - t0 - out_g.stats.seconds))
         split.setdefault("backward", []).append((0, t2 - t1))
     graph_queries = out_g.stats.queries  # misses take differentiable values: more queries
+    skip_queries = step(True, skip)[0].stats.queries  # the grid's own queries included
     base = statistics.median(times[kinds[0][0]])
     rows = []
     for k, _ in kinds:
         sec = statistics.median(times[k])
+        queries = out.stats.queries if k == kinds[0][0] else skip_queries if "grid" in k else graph_queries
         rows.append({"pass": k, "size": size, "views": cams.B, "rays": int(pix.numel()), "hits": out.stats.hits,
-                     "queries": out.stats.queries if k == kinds[0][0] else graph_queries, "seconds_median": round(sec, 4), "vs_forward": round(sec / base, 3)})
+                     "queries": queries, "seconds_median": round(sec, 4), "vs_forward": round(sec / base, 3)})
         say(f"  {k:<20} {sec:8.3f} s  {sec / base:.2f}x")
     for name, vals in split.items():
         sec = statistics.median(v[1] for v in vals)
