@@ -274,15 +274,24 @@ def pixels_of(X: np.ndarray, K, R, t, size: tuple[int, int]):
     return np.where(ok, v, 0).astype(int), np.where(ok, u, 0).astype(int), ok, z
 
 
-def view_votes(X: np.ndarray, masks: np.ndarray, K, R, t, min_seen: int) -> np.ndarray:
-    """The share [M] of the views that see each point X [M, 3] (in front, inside the frame)
-    whose mask [N, H, W] holds it; 0 where fewer than ``min_seen`` views see it (a point near
-    the frames' edge that two views see and hold by chance is not evidence)."""
+def view_votes(X: np.ndarray, masks: np.ndarray, K, R, t, min_seen: int, whole: bool = False) -> np.ndarray:
+    """The share [M] of the views that see each point X [M, 3] whose mask [N, H, W] holds it;
+    0 where fewer than ``min_seen`` views see it (a point near the frames' edge that two views
+    see and hold by chance is not evidence).
+
+    A view sees the points in front of it inside its frame and, with ``whole``, when its mask
+    keeps off the frame's border (the whole object is in the frame), every point: one outside
+    its frame or behind it is then not the object. Without that, the space behind an object
+    seen from one side (an arc of a handheld video) lies outside the frames of the views that
+    would carve it: align's hull of a table grew to 2.9 times its width.
+    """
     held, seen = np.zeros(len(X), np.int32), np.zeros(len(X), np.int32)
     for i in range(len(masks)):
-        vi, ui, ok, _ = pixels_of(X, K[i], R[i], t[i], masks.shape[1:])
-        seen += ok
-        held += ok & masks[i][vi, ui].astype(bool)
+        m = masks[i].astype(bool)
+        vi, ui, ok, _ = pixels_of(X, K[i], R[i], t[i], m.shape)
+        inside = not (m[0].any() or m[-1].any() or m[:, 0].any() or m[:, -1].any())
+        seen += 1 if whole and inside else ok
+        held += ok & m[vi, ui]
     return np.where(seen >= min_seen, held / np.maximum(seen, 1), 0.0)
 
 

@@ -9,7 +9,7 @@ from scipy.spatial.transform import Rotation
 
 import dist_core as dc
 from dist_core import analytic as A
-from pipeline.stages.align import _normalisation, up_direction
+from pipeline.stages.align import _normalisation, up_direction, visual_hull
 from pipeline.stages.optimize import outline_band, pixel_uv, ray_weights
 
 Q = Rotation.from_rotvec([1.2, -2.0, 0.7]).as_matrix()  # an arbitrary world frame (139 degrees)
@@ -141,3 +141,22 @@ def test_mesh_silhouettes_match_the_closed_form_ones_under_a_similarity():
     assert dc.iou(got, want) > 0.995  # 0.9986: a few boundary pixels of the 96^3 facets
     # Another similarity (1 / s, R^T, -t): the object is not where the rays look for it.
     assert dc.iou(mesh_silhouettes(caster, world, 1 / s, R.T, -t), want) < 0.5
+
+
+def test_the_hull_of_an_object_seen_from_one_side_is_carved_by_views_it_lies_outside():
+    # A ball seen from an arc of 140 degrees, tightly framed, every mask inside its frame
+    # (closed form): the space behind the ball lies outside the frames of the views at the
+    # arc's ends, which must still carve it (the whole object is in their frames). The hull's
+    # extent along each axis is then near the ball's diameter (1.78 x 1.11 x 1.55 when views
+    # only carve what is in their frames).
+    ball = A.Sphere(0.5)
+    az = np.radians(np.linspace(-70, 70, 15))
+    eyes = [[3 * math.sin(a), 1.0, 3 * math.cos(a)] for a in az]
+    cams = dc.Camera.look_at(eyes, [0, 0, 0], [0, 1, 0], (300.0, 300.0, 60.0, 60.0), (120, 120), dtype=torch.float64)
+    o, d, _ = cams.rays()
+    masks = torch.isfinite(ball.intersect(o.reshape(-1, 3), d.reshape(-1, 3))).reshape(cams.B, 120, 120).numpy()
+    assert not (masks[:, 0].any() or masks[:, -1].any() or masks[:, :, 0].any() or masks[:, :, -1].any())
+    hull, voxel = visual_hull(cams, masks, 48)
+    extent = hull.max(0) - hull.min(0) + voxel
+    assert (extent < 1.3).all(), extent
+    assert (extent > 0.95).all(), extent  # and the ball itself is kept

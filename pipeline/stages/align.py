@@ -1,7 +1,8 @@
 """Stage ``align``: the initial canonical-to-world similarity, without ground truth.
 
 - centre and size from the masks' visual hull (voxels inside the mask of nearly every view
-  that sees them): per heading hypothesis, the centre of the hull's bounding box in that
+  that sees them; a view whose mask is clear of its frame's border sees all of space, the
+  whole object being in its frame): per heading hypothesis, the centre of the hull's bounding box in that
   hypothesis' canonical axes (as DeepSDF's normalisation centres a shape; a box in the
   world's arbitrary axes, COLMAP's for instance, is off-centre for a rotated object), scaled
   so the canonical unit sphere holds the hull with DeepSDF's 1.03 (estimated masks: their
@@ -39,10 +40,11 @@ KEY_FIGURE = "best_iou"
 
 
 def _carve(cams: dc.Camera, masks: np.ndarray, lo: np.ndarray, hi: np.ndarray, res: int, agree: float):
-    """Voxel centres of the box [lo, hi] inside the masks of >= ``agree`` of the views seeing them."""
+    """Voxel centres of the box [lo, hi] inside the masks of >= ``agree`` of the views seeing them
+    (a view whose mask keeps off its frame's border sees every point: ``view_votes``)."""
     axes = [np.linspace(lo[i], hi[i], res) for i in range(3)]
     pts = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
-    share = view_votes(pts, masks, cams.K.numpy(), cams.R.numpy(), cams.t.numpy(), max(2, cams.B // 2))
+    share = view_votes(pts, masks, cams.K.numpy(), cams.R.numpy(), cams.t.numpy(), max(2, cams.B // 2), whole=True)
     return pts[share >= agree], (hi - lo) / (res - 1)
 
 
