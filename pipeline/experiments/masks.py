@@ -111,7 +111,8 @@ def table(rows: list[dict], args) -> str:
     ok = [r for r in rows if "mean_iou" in r]
     lines = ["# Estimated masks against the simulator's", "",
              f"`python -m pipeline.experiments.masks --scenes {' '.join(args.scenes)} --categories "
-             f"{' '.join(args.categories)} --n {args.n} --cameras {args.cameras}`", "",
+             f"{' '.join(args.categories)} --n {args.n} --cameras {args.cameras}"
+             f"{' --reconstruct' if getattr(args, 'reconstruct', False) else ''} --out {args.out}`", "",
              "Mean over views of the IoU with the true mask, per scene, then the mean of the scenes.", "",
              "| preset | category | scenes | mean IoU | worst scene | worst view |", "|---|---|---|---|---|---|"]
     for s, label, g in _groups(ok, args):
