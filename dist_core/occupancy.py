@@ -9,13 +9,13 @@ reads it, so cells can be proven empty only when ``L * sqrt(3) / 2 * h`` is belo
 The march's own steps assume ``L = 1``: a step of ``f`` trusts the ball of radius ``f``.
 
 The grid is built afresh for every trace (a code changes every optimisation step), over the
-cubes that meet the bounding sphere, in the field's own (world) frame. The cells that may
-hold surface are dilated by one cell; a point outside the dilated set is then at least ``h``
-from every such cell, so samples ``h`` apart along a ray prove the stretches between them
-empty: each ray marches only from just before its first sample in the dilated set to just
-after its last, and a ray with none is a miss without a query. Cells that meet the sphere's
-boundary with a negative value count as occupied, so that a ray entering the sphere inside
-the object still hits the sphere there (the tracer's clipping rule).
+cubes that meet the bounding sphere, in the field's own (world) frame. A cell counts as empty
+only when the ball its centre's value clears also covers every point within a quarter cell of
+it; samples half a cell apart along a ray then prove the stretches between them empty, so each
+ray marches only from a quarter cell before its first sample in a cell that may hold surface to
+a quarter cell after its last, and a ray with none is a miss without a query. Cells that meet
+the sphere's boundary with a negative value count as occupied, so that a ray entering the
+sphere inside the object still hits the sphere there (the tracer's clipping rule).
 
 Where the bound fails (a field steeper than ``L``), a ray can start past a surface. The
 tracer re-marches from the sphere any ray whose first value after a skip is inside the
@@ -36,20 +36,20 @@ class Occupancy:
 
     lo: torch.Tensor  # [3] the cube's corner
     h: float  # cell side
-    occ: torch.Tensor  # [n, n, n] bool: may hold surface, dilated by one cell
+    occ: torch.Tensor  # [n, n, n] bool: may hold surface
     value: torch.Tensor  # [n, n, n] clamped |f| at the cell centres; inf where not evaluated
     queries: int  # centres evaluated
 
 
-def build(F, cells: int, radius: float, center, clamp: float, threshold: float, lipschitz: float,
-          device=None) -> Occupancy:
-    """The occupancy of the sphere (``radius``, ``center``) on a ``cells``^3 grid of its cube.
+def build(F, cfg, threshold: float, device=None) -> Occupancy:
+    """The occupancy of the bounding sphere on a ``cfg.skip_cells``^3 grid of its cube.
 
     F: the field's marching copy, points [P, 3] -> [P] (a ``QueryCounter``: queries counted).
-    clamp, threshold: the march's step clamp and convergence threshold (world units).
+    cfg: the march's settings (a ``tracer.MarchConfig`` in the field's units: bounding sphere,
+    step clamp, ``skip_cells``, ``skip_lipschitz``); threshold: its convergence threshold.
     """
-    R = float(radius)
-    c = torch.as_tensor(center, dtype=torch.float32, device=device)
+    R, cells, clamp, lipschitz = float(cfg.bound_radius), cfg.skip_cells, cfg.clamp, cfg.skip_lipschitz
+    c = torch.as_tensor(cfg.bound_center, dtype=torch.float32, device=device)
     h = 2 * R / cells
     lo = c - R
     ax = torch.arange(cells, dtype=torch.float32, device=device)

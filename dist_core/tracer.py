@@ -374,8 +374,7 @@ def trace(field, cams, cfg: MarchConfig, uv: torch.Tensor | None = None, buffer:
             S, steps = _trace_c2f(F, cams, cfg, buffer, mdtype)
         else:
             if cfg.skip_cells and not cfg.naive:
-                grid = occupancy.build(F, cfg.skip_cells, cfg.bound_radius, cfg.bound_center, cfg.clamp, thr,
-                                       cfg.skip_lipschitz, cams.R.device)
+                grid = occupancy.build(F, cfg, thr, cams.R.device)
             if uv is None:
                 uv = cams.pixel_grid().reshape(1, -1, 2).expand(cams.B, -1, -1)
             o, d, _ = (a.detach() for a in cams.rays(uv))

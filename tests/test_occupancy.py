@@ -14,8 +14,7 @@ from helpers import Counting, boundary_band, front_camera, truth
 def _grid(field, cells, cfg):
     F = dc.QueryCounter(field, 1 << 16)
     with torch.no_grad():
-        return occupancy.build(F, cells, cfg.bound_radius, cfg.bound_center, cfg.clamp, cfg.threshold,
-                               cfg.skip_lipschitz), F.n
+        return occupancy.build(F, dataclasses.replace(cfg, skip_cells=cells), cfg.threshold), F.n
 
 
 @pytest.mark.parametrize("shape", ["chair", "torus"])
