@@ -280,16 +280,17 @@ def view_votes(X: np.ndarray, masks: np.ndarray, K, R, t, min_seen: int, whole: 
     see and hold by chance is not evidence).
 
     A view sees the points in front of it inside its frame and, with ``whole``, when its mask
-    keeps off the frame's border (the whole object is in the frame), every point: one outside
-    its frame or behind it is then not the object. Without that, the space behind an object
-    seen from one side (an arc of a handheld video) lies outside the frames of the views that
-    would carve it: align's hull of a table grew to 2.9 times its width.
+    holds something and keeps off the frame's border (the whole object is in the frame), every
+    point: one outside its frame or behind it is then not the object. Without that, the space
+    behind an object seen from one side (an arc of a handheld video) lies outside the frames of
+    the views that would carve it: align's hull of a table grew to 2.9 times its width.
     """
     held, seen = np.zeros(len(X), np.int32), np.zeros(len(X), np.int32)
     for i in range(len(masks)):
         m = masks[i].astype(bool)
         vi, ui, ok, _ = pixels_of(X, K[i], R[i], t[i], m.shape)
-        inside = not (m[0].any() or m[-1].any() or m[:, 0].any() or m[:, -1].any())
+        # An empty mask says nothing of where the object is (a frame panned away from it).
+        inside = m.any() and not (m[0].any() or m[-1].any() or m[:, 0].any() or m[:, -1].any())
         seen += 1 if whole and inside else ok
         held += ok & m[vi, ui]
     return np.where(seen >= min_seen, held / np.maximum(seen, 1), 0.0)

@@ -160,3 +160,9 @@ def test_the_hull_of_an_object_seen_from_one_side_is_carved_by_views_it_lies_out
     extent = hull.max(0) - hull.min(0) + voxel
     assert (extent < 1.3).all(), extent
     assert (extent > 0.95).all(), extent  # and the ball itself is kept
+    # Frames panned away from the object (empty masks) carve nothing outside their frames.
+    away = dc.Camera.look_at([[3.0, 1.0, 0.0]] * 3, [[6.0, 1.0, 0.0]] * 3, [0, 1, 0], (300.0, 300.0, 60.0, 60.0),
+                             (120, 120), dtype=torch.float64)
+    both = dc.Camera(torch.cat([cams.K, away.K]), torch.cat([cams.R, away.R]), torch.cat([cams.t, away.t]), cams.size)
+    hull2, _ = visual_hull(both, np.concatenate([masks, np.zeros((3, 120, 120), bool)]), 48)
+    assert len(hull2) > 0.8 * len(hull)
