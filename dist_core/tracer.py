@@ -175,6 +175,13 @@ class _Rays:
               "bracket", "t_hi", "f_hi", "side", "safe", "gap", "pending", "t_min", "abs_min", "f_min", "own_min", "skipped", "buf_t", "buf_f",
               "t_cs", "lat")
 
+    def put(self, idx, sub: "_Rays") -> None:
+        """Write the marching state of ``sub`` (rays ``idx`` of this one, marched apart) back."""
+        for k in self.FIELDS:
+            v = getattr(sub, k)
+            if v is not None and k not in ("o", "d", "lat"):
+                getattr(self, k)[idx] = v
+
     def take(self, idx):
         new = object.__new__(_Rays)
         for k in self.FIELDS:
@@ -421,10 +428,7 @@ def _unskip(S: _Rays, F: QueryCounter, cfg: MarchConfig, threshold: float) -> in
         return 0
     R = _root_rays(S.o[bad], S.d[bad], cfg, S.K)
     _march(R, F, cfg, cfg.max_steps, threshold, True)
-    for k in _Rays.FIELDS:
-        v = getattr(R, k)
-        if v is not None and k not in ("o", "d", "lat"):
-            getattr(S, k)[bad] = v
+    S.put(bad, R)
     return int(bad.numel())
 
 
@@ -458,10 +462,7 @@ def _polish(S: _Rays, field, F: QueryCounter, cfg: MarchConfig) -> int:
     F32 = QueryCounter(marching(field, torch.float32), cfg.chunk)
     steps = _march(sub, F32, cfg, cfg.finish_steps, cfg.threshold, True, secant=cfg.finish_secant)
     F.n += F32.n
-    for k in _Rays.FIELDS:
-        v = getattr(sub, k)
-        if v is not None and k not in ("o", "d", "lat"):
-            getattr(S, k)[idx] = v
+    S.put(idx, sub)
     return steps
 
 

@@ -49,6 +49,7 @@ import torch
 
 import dist_core as dc
 
+from ..config import OptimConfig
 from ..console import Bars, error, say
 
 ROWS = [  # (row name in the table, tracer preset, overrides); --rows takes names or presets
@@ -281,8 +282,10 @@ def _write_table(out: Path, name: str, rows: list[dict], title: str, header: lis
     say(f"wrote {out / name}.csv, {name}.md")
 
 
-RAYS_PER_VIEW, BACKWARD_VIEWS = 1024, (0, 1, 2, 3)  # optimize's defaults: 4 views x 1,024 pixels
-SKIP_CELLS = 24  # optimize's occupancy grid (optim.tracer.skip_cells)
+# optimize's defaults, read from its config so that the bench follows them: 4 views x
+# optim.rays_per_view pixels, and its occupancy grid (optim.tracer.skip_cells).
+RAYS_PER_VIEW, BACKWARD_VIEWS = OptimConfig().rays_per_view, (0, 1, 2, 3)
+SKIP_CELLS = OptimConfig().tracer.skip_cells
 
 
 def backward_rows(field, size: int, repeats: int, seed: int = 0) -> list[dict]:
