@@ -56,6 +56,9 @@ class MarchConfig:
     coarse_threshold: float = 1e-3  # a bf16 march hands rays to float32 this close to a surface
     finish_steps: int = 25  # float32 steps after a bf16 march
     finish_secant: bool = False  # aim those steps past the root their last two samples predict
+    # Aim the finest coarse-to-fine scale's steps the same way (frames only: scattered rays'
+    # closest approaches, which the silhouette loss reads, would move).
+    c2f_secant: bool = False
     chunk: int = 1 << 16  # points per field call in the march
     # Empty-space skipping (``occupancy``): cells per axis of a grid over the bounding sphere's
     # cube, built from the field each trace; 0: off. A cell is proven empty by one query under
@@ -90,15 +93,22 @@ _PRESETS: dict[str, MarchConfig] = {
     # pixels) 50 left 46 grazing rays unfinished, counted as misses on the silhouette where
     # the loss acts (3,253 hits against the converged reference's 3,275); 75 found all 3,275
     # for 0.6% more queries.
+    # The finest scale's steps are secant-aimed (``c2f_secant``), with 4 steps at every coarser
+    # scale (was (4, 3, 3, 2), plain): on the fitted 8x512 chair decoder at 512 px 447,770 ->
+    # 293,183 queries (1.71 -> 1.12 a pixel), IoU 0.99960 -> 0.99954 and p99 depth error
+    # 2.1e-4 -> 1.3e-4 against the converged reference (``dist``: 2.0e-4); at 128 px 46,618 ->
+    # 28,226. Extra coarse steps pay once the children close in fast: plain children spent 5.4
+    # queries each at full resolution, many crawling along oblique faces.
     "fast": MarchConfig(
-        dynamic=True, aggressive=1.5, c2f_scales=(16, 8, 4, 2, 1), c2f_steps=(4, 3, 3, 2),
+        dynamic=True, aggressive=1.5, c2f_scales=(16, 8, 4, 2, 1), c2f_steps=(4, 4, 4, 4), c2f_secant=True,
         march_dtype="auto", **{**_PAPER, "max_steps": 75},
     ),
-    # fast with a secant-aimed float32 finish (``_polish``): fewer queries and a smaller p99
-    # against the reference, but the demo reconstruction's Chamfer x1000 was 0.960 with it
-    # (0.933 without; target <= 0.95), so it is not the default.
+    # fast with a secant-aimed float32 finish after a bf16 march (``_polish``) and the paper's
+    # 50 steps: fewer queries where bf16 runs, but the demo reconstruction (then rendered as
+    # whole frames, on an AMX CPU) ended at Chamfer x1000 0.960 with it against 0.933, so it
+    # is not the default. Without bf16 it differs from fast only in its 50 steps.
     "fast-secant": MarchConfig(
-        dynamic=True, aggressive=1.5, c2f_scales=(16, 8, 4, 2, 1), c2f_steps=(4, 3, 3, 2),
+        dynamic=True, aggressive=1.5, c2f_scales=(16, 8, 4, 2, 1), c2f_steps=(4, 4, 4, 4), c2f_secant=True,
         march_dtype="auto", finish_secant=True, **_PAPER,
     ),
     # Converged reference for accuracy measurements: plain steps, tight threshold.
@@ -158,6 +168,10 @@ class _Rays:
         self.safe = torch.zeros(N, **f32)  # guaranteed-free part of the last step
         self.gap = torch.zeros(N, **f32)  # the rest of the last step, not yet proven free
         self.pending = torch.zeros(N, dtype=torch.bool, device=dev)  # last step was aggressive
+        self.back = torch.zeros(N, **f32)  # length of the last step back out of the object (0: none)
+        # How fast s0 * f falls along the ray between its last two samples (0: not known); a
+        # coarse-to-fine child inherits its parent's, so a secant step needs one sample, not two.
+        self.slope = torch.zeros(N, **f32)
         self.t_min = t_start.clone()
         self.abs_min = torch.full((N,), math.inf, **f32)
         self.f_min = torch.zeros(N, **f32)
@@ -172,7 +186,7 @@ class _Rays:
         self.buf_f = torch.full((N, K), math.inf, **f32) if K else None
 
     FIELDS = ("o", "d", "t", "t_entry", "t_far", "status", "s0", "first", "clip_start", "has_lo", "t_lo", "f_lo",
-              "bracket", "t_hi", "f_hi", "side", "safe", "gap", "pending", "t_min", "abs_min", "f_min", "own_min", "skipped", "buf_t", "buf_f",
+              "bracket", "t_hi", "f_hi", "side", "safe", "gap", "pending", "back", "slope", "t_min", "abs_min", "f_min", "own_min", "skipped", "buf_t", "buf_f",
               "t_cs", "lat")
 
     def put(self, idx, sub: "_Rays") -> None:
@@ -274,20 +288,28 @@ def _step(S: _Rays, idx: torch.Tensor, f: torch.Tensor, cfg: MarchConfig, thresh
     new_t = torch.where(bracket & (up_hi | up_lo), sec, new_t)
     narrow = bracket & ((t_hi - t_lo) < 1e-7)
 
-    # A crossing with no point behind it (a coarse-to-fine child started inside): step back.
+    # A crossing with no point behind it (a coarse-to-fine child started inside, just past a
+    # surface its parent's free stretch nearly reached): step back, doubling the step each
+    # time. Steps of |f| alone never get out at grazing incidence (|f| shrinks by the sine
+    # each step: 59 steps left a ray inside a box face 6e-4 deep); the stretch behind the
+    # start is free, so a long step back lands outside and the march goes on from there.
     back = crossed & ~has_lo & ~bracket
-    new_t = torch.where(back, torch.maximum(t + sf, t_entry), new_t)
+    back_len = torch.maximum(-sf, 2 * S.back[idx])
+    new_t = torch.where(back, torch.maximum(t - back_len, t_entry), new_t)
+    S.back[idx] = torch.where(back, back_len, torch.zeros_like(back_len))
 
     # Ordinary (or aggressive) step from an accepted point.
     adv = same & ~reject & ~bracket
     step = sf.clamp(max=cfg.clamp)
     reach = alpha * step
+    slope = torch.where(has_lo & (t > t_lo), (f_lo - sf) / (t - t_lo).clamp_min(1e-12), S.slope[idx])
+    S.slope[idx] = slope
     if secant:
-        # Two accepted samples on a falling field predict the root at sf / slope: aim past it
-        # (x1.5), so that the step usually brackets the surface and regula falsi ends it,
-        # instead of being rejected just short of it. Capped like the longest aggressive step.
-        slope = (f_lo - sf) / (t - t_lo).clamp_min(1e-12)
-        aim = torch.where(has_lo & (slope > 0), 1.5 * sf / slope.clamp_min(1e-12), reach)
+        # Two samples on a falling field (or one and the parent's slope) predict the root at
+        # sf / slope: aim past it (x1.5), so that the step usually brackets the surface and
+        # regula falsi ends it, instead of being rejected just short of it. Capped like the
+        # longest aggressive step.
+        aim = torch.where(slope > 0, 1.5 * sf / slope.clamp_min(1e-12), reach)
         reach = torch.maximum(reach, aim.clamp(max=alpha * cfg.clamp))
     t_lo = torch.where(adv, t, t_lo)
     f_lo = torch.where(adv, sf, f_lo)
@@ -513,8 +535,9 @@ def _trace_c2f(F: QueryCounter, cams, cfg: MarchConfig, K: int, mdtype):
     S.lat = lateral(b_idx, s, scales[1])
     steps = 0
     for level, scale in enumerate(scales):
-        steps += _march(S, F, cfg, budget[level], thr, cfg.dynamic)
-        if level == len(scales) - 1:
+        finest = level == len(scales) - 1
+        steps += _march(S, F, cfg, budget[level], thr, cfg.dynamic, secant=cfg.c2f_secant and finest)
+        if finest:
             break
         nxt = scales[level + 1]
         Hn, Wn = -(-H // nxt), -(-W // nxt)
@@ -538,6 +561,7 @@ def _trace_c2f(F: QueryCounter, cams, cfg: MarchConfig, K: int, mdtype):
         C.t_min = torch.where(okn & ~root, S.t_min[parent], torch.where(okn, t_start, (-(o * d).sum(-1)).clamp_min(0)))
         C.abs_min = torch.where(okn & ~root, S.abs_min[parent], C.abs_min)
         C.f_min = torch.where(okn & ~root, S.f_min[parent], C.f_min)
+        C.slope = torch.where(root, C.slope, S.slope[parent])  # nearly parallel rays: a secant's first aim
         if level + 2 < len(scales):
             C.lat = lateral(b_idx, nxt, scales[level + 2])
         S = C

@@ -599,3 +599,31 @@ def _fitted_small_decoder():
         opt.step()
     dec.eval()
     return dec, code
+
+
+@pytest.mark.parametrize("shape", ["box", "chair"])
+def test_secant_aimed_finest_scale_matches_closed_form_with_fewer_queries(shape):
+    """Coarse-to-fine children start near the surface, often at oblique incidence, where
+    plain and aggressive steps close in geometrically. Aiming the finest scale's steps past
+    the root the last two samples predict must find the same pixels, as deep, for fewer
+    queries. The box is turned so that most of its faces are seen at grazing angles; there a
+    child can also start just inside a face (its parent's free stretch is exact only to second
+    order), and steps back of |f| alone left such a pixel inside after all 59 of its steps (a
+    hole in the silhouette); doubling steps back get it out."""
+    field = {"chair": A.chair(),
+             "box": A.Transformed(A.Box((0.45, 0.3, 0.35)), R=dc.so3_exp(torch.tensor([1.1, 0.4, 0.2])))}[shape]
+    cams = front_camera((96, 128), B=2)
+    base = dc.TracerConfig.preset("fast", march_dtype="float32", c2f_secant=False)
+    with torch.no_grad():
+        plain = dc.render(field, cams, base)
+        aimed = dc.render(field, cams, dataclasses.replace(base, c2f_secant=True))
+    _, z = truth(field, cams)
+    true_hit = torch.isfinite(z)
+    away = ~boundary_band(true_hit)
+    assert torch.equal(aimed.hit[away], true_hit[away])
+    both, both_p = aimed.hit & true_hit, plain.hit & true_hit
+    assert both.sum() > 2000
+    err, err_p = (aimed.depth[both] - z[both]).abs(), (plain.depth[both_p] - z[both_p]).abs()
+    assert torch.quantile(err[away[both]].double(), 0.99) <= max(torch.quantile(err_p[away[both_p]].double(), 0.99), 1e-5)
+    # Measured: box 83,964 against 107,557; chair 88,152 against 96,451 (misses dominate).
+    assert aimed.stats.march_queries < {"box": 0.85, "chair": 0.95}[shape] * plain.stats.march_queries
