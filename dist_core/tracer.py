@@ -302,8 +302,9 @@ def _step(S: _Rays, idx: torch.Tensor, f: torch.Tensor, cfg: MarchConfig, thresh
     adv = same & ~reject & ~bracket
     step = sf.clamp(max=cfg.clamp)
     reach = alpha * step
-    slope = torch.where(has_lo & (t > t_lo), (f_lo - sf) / (t - t_lo).clamp_min(1e-12), S.slope[idx])
-    S.slope[idx] = slope
+    if secant or S.lat is not None:  # read by aimed steps and handed to children only
+        slope = torch.where(has_lo & (t > t_lo), (f_lo - sf) / (t - t_lo).clamp_min(1e-12), S.slope[idx])
+        S.slope[idx] = slope
     if secant:
         # Two samples on a falling field (or one and the parent's slope) predict the root at
         # sf / slope: aim past it (x1.5), so that the step usually brackets the surface and
