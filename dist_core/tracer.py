@@ -294,9 +294,10 @@ def _step(S: _Rays, idx: torch.Tensor, f: torch.Tensor, cfg: MarchConfig, thresh
     # each step: 59 steps left a ray inside a box face 6e-4 deep); the stretch behind the
     # start is free, so a long step back lands outside and the march goes on from there.
     back = crossed & ~has_lo & ~bracket
-    back_len = torch.maximum(-sf, 2 * S.back[idx])
-    new_t = torch.where(back, torch.maximum(t - back_len, t_entry), new_t)
-    S.back[idx] = torch.where(back, back_len, torch.zeros_like(back_len))
+    if back.any():  # children only; a ray once outside gains has_lo and never steps back again
+        back_len = torch.maximum(-sf, 2 * S.back[idx])
+        new_t = torch.where(back, torch.maximum(t - back_len, t_entry), new_t)
+        S.back[idx] = torch.where(back, back_len, torch.zeros_like(back_len))
 
     # Ordinary (or aggressive) step from an accepted point.
     adv = same & ~reject & ~bracket
