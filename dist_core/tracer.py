@@ -95,10 +95,11 @@ _PRESETS: dict[str, MarchConfig] = {
     # for 0.6% more queries.
     # The finest scale's steps are secant-aimed (``c2f_secant``), with 4 steps at every coarser
     # scale (was (4, 3, 3, 2), plain): on the fitted 8x512 chair decoder at 512 px 447,770 ->
-    # 293,183 queries (1.71 -> 1.12 a pixel), IoU 0.99960 -> 0.99954 and p99 depth error
+    # 293,183 march queries (1.71 -> 1.12 a pixel), IoU 0.99960 -> 0.99954 and p99 depth error
     # 2.1e-4 -> 1.3e-4 against the converged reference (``dist``: 2.0e-4); at 128 px 46,618 ->
-    # 28,226. Extra coarse steps pay once the children close in fast: plain children spent 5.4
-    # queries each at full resolution, many crawling along oblique faces.
+    # 28,226 (before the doubled steps back in ``_step``; with them, ``dist-bench renderer``
+    # at 512 px: 298,771). Extra coarse steps pay once the children close in fast: plain
+    # children spent 5.4 queries each at full resolution, many crawling along oblique faces.
     "fast": MarchConfig(
         dynamic=True, aggressive=1.5, c2f_scales=(16, 8, 4, 2, 1), c2f_steps=(4, 4, 4, 4), c2f_secant=True,
         march_dtype="auto", **{**_PAPER, "max_steps": 75},

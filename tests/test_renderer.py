@@ -625,5 +625,6 @@ def test_secant_aimed_finest_scale_matches_closed_form_with_fewer_queries(shape)
     assert both.sum() > 2000
     err, err_p = (aimed.depth[both] - z[both]).abs(), (plain.depth[both_p] - z[both_p]).abs()
     assert torch.quantile(err[away[both]].double(), 0.99) <= max(torch.quantile(err_p[away[both_p]].double(), 0.99), 1e-5)
-    # Measured: box 83,964 against 107,557; chair 88,152 against 96,451 (misses dominate).
+    # Measured (fast's 4, 4, 4, 4 steps): box 55,482 against 81,985; chair 52,576 against 60,569
+    # (misses dominate there).
     assert aimed.stats.march_queries < {"box": 0.85, "chair": 0.95}[shape] * plain.stats.march_queries

@@ -284,8 +284,9 @@ def _write_table(out: Path, name: str, rows: list[dict], title: str, header: lis
 
 # optimize's defaults, read from its config so that the bench follows them: 4 views x
 # optim.rays_per_view pixels, and its occupancy grid (optim.tracer.skip_cells).
-RAYS_PER_VIEW, BACKWARD_VIEWS = OptimConfig().rays_per_view, (0, 1, 2, 3)
-SKIP_CELLS = OptimConfig().tracer.skip_cells
+_OPTIM = OptimConfig()
+RAYS_PER_VIEW, BACKWARD_VIEWS = _OPTIM.rays_per_view, (0, 1, 2, 3)
+SKIP_CELLS = _OPTIM.tracer.skip_cells
 
 
 def backward_rows(field, size: int, repeats: int, seed: int = 0) -> list[dict]:
