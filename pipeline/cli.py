@@ -21,8 +21,9 @@ Common overrides: prior=chair (or prior_dir=<folder>)  optim.iters=200  optim.tr
   optim.code_warmup=30 (the code's rate ramps up while the similarity settles)
   optim.refine_cameras=true (per-camera pose updates; export and evaluate use them)
   threads=1 (torch threads; default: what a launcher leaves the job, else every core)
-  observation=silhouette|depth|silhouette_depth|photometric (what the fit compares with;
-    default: the masks and depth the input has)   method=deepsdf (DeepSDF's fit to the depth points)
+  observation=silhouette|depth|silhouette_depth|photometric|silhouette_photometric (what the
+    fit compares with; default: the masks and depth the input has)
+  method=deepsdf (DeepSDF's fit to the depth points)
   method=lin (a Lin et al.-style photometric mesh fit; lin.w_mask=1 adds the silhouette;
     lin.variant=vertices frees the vertices)
   align.source=given align.init_file=gt/sim3.json (the placement known: one view is enough)

@@ -57,6 +57,8 @@ def test_observation_modes_set_what_the_fit_uses():
     assert got["silhouette"].observe.masks == "auto" and got["silhouette"].optim.w_depth == 0  # masks/, else estimated
     assert got["silhouette_depth"].optim.w_depth == 1 and got["silhouette_depth"].observe.masks == "auto"
     assert got["photometric"].optim.w_photo > 0 and got["photometric"].optim.w_depth == 0
+    both = compose("recon", base + ["observation=silhouette_photometric"]).optim
+    assert both.w_sil == 1 and 0 < both.w_photo < 1 and both.w_depth == 0 and both.lr_code == 0.01
     assert compose("recon", base).observe.masks == "auto"  # no mode: everything the input has
 
 

@@ -81,7 +81,7 @@ CAMERA_FIT = ["align.source=given", "align.init_file=fixed_shape.json", "optim.f
 VIDEO_CATEGORIES = ["chair", "plane", "car"]
 VIDEO_METHODS = {"lin": ["method=lin"], "lin_mask": ["method=lin", "lin.w_mask=1"],
                  "dist_photo": ["observation=photometric", "observe.masks=given"],  # masks place it, the fit ignores them
-                 "dist_mask": [], "dist_mask_photo": ["optim.w_photo=1"]}
+                 "dist_mask": [], "dist_mask_photo": ["observation=silhouette_photometric"]}
 VIDEO_BASE = [*LEAN]
 VIDEO_COLUMNS = ["category", "shape", "method", "cameras", "chamfer_x1000", "chamfer_acc", "chamfer_comp", "seconds"]
 SPARSE_COLUMNS = ["category", "shape", "method", "level", "chamfer_x1000", "seconds"]
