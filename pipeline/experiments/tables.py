@@ -425,8 +425,8 @@ def video_markdown(rows: list[dict], cmd: str) -> str:
 
 
 def video_figure(rows: list[dict], path: Path, per_category: int = 1) -> None:
-    """Shaded canonical meshes side by side: the truth, Lin-style, DIST (true cameras), for the
-    first ``per_category`` shapes of each category."""
+    """Shaded canonical meshes side by side: the truth, Lin-style, DIST's three modes (true
+    cameras), for the first ``per_category`` shapes of each category."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -436,7 +436,7 @@ def video_figure(rows: list[dict], path: Path, per_category: int = 1) -> None:
     from ..pictures import shade
 
     cols = [("truth", None), ("lin", "lin"), ("lin_mask", "lin_mask"), ("dist_photo", "dist_photo"),
-            ("dist_mask", "dist_mask")]
+            ("dist_mask", "dist_mask"), ("dist_mask_photo", "dist_mask_photo")]
     picks = []
     for cat in dict.fromkeys(r["category"] for r in rows):
         for shape in list(dict.fromkeys(r["shape"] for r in rows if r["category"] == cat))[:per_category]:
