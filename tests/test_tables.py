@@ -52,12 +52,12 @@ def test_deepsdf_samples_lie_on_and_beside_the_surface_in_the_canonical_frame():
 
 def test_observation_modes_set_what_the_fit_uses():
     base = ["input=/x", "workdir=/y"]
-    got = {o: compose("recon", base + [f"observation={o}"]) for o in tables.OBSERVATIONS}
+    got = {o: compose("recon", base + [f"observation={o}"]) for o in [*tables.OBSERVATIONS, "silhouette_photometric"]}
     assert got["depth"].observe.masks == "none" and got["depth"].optim.w_depth == 1
     assert got["silhouette"].observe.masks == "auto" and got["silhouette"].optim.w_depth == 0  # masks/, else estimated
     assert got["silhouette_depth"].optim.w_depth == 1 and got["silhouette_depth"].observe.masks == "auto"
     assert got["photometric"].optim.w_photo > 0 and got["photometric"].optim.w_depth == 0
-    both = compose("recon", base + ["observation=silhouette_photometric"]).optim
+    both = got["silhouette_photometric"].optim
     assert both.w_sil == 1 and 0 < both.w_photo < 1 and both.w_depth == 0 and both.lr_code == 0.01
     assert compose("recon", base).observe.masks == "auto"  # no mode: everything the input has
 
