@@ -38,3 +38,31 @@ def test_real_meshes_get_rows_of_their_own():
     per = real_table(runs + real, {"ikea_chairs/stefan": 1.0, "chairs/ChairArms4": 2.0}).splitlines()[2:]
     assert per == ["| ikea_chairs/stefan | 1.000 | 1.500 | 1.50x | 3.000 | 3.00x | 0.900 |",
                    "| chairs/ChairArms4 | 2.000 | 6.000 | 3.00x | n/a | n/a | 0.900 |"]
+
+
+def test_a_masks_variant_starts_from_the_observe_stage_and_resumes(tmp_path, monkeypatch):
+    """``--variant``: its runs are copies of the scene's stages up to observe (so the masks are
+    the same ones), its figures are kept apart from the default's, and a rerun reads them back."""
+    from pipeline.experiments import masks
+
+    base = tmp_path / "runs" / "s"
+    for f in ("ingest.done.json", "observe.done.json", "observe/masks.npy", "optimize.done.json", "optim/ckpt.pt",
+              "init.json", "iou.json"):
+        (base / f).parent.mkdir(parents=True, exist_ok=True)
+        (base / f).write_text("{}")
+    calls = []
+
+    def fit(scene, run, category, which, log, overrides):
+        calls.append((run.name, which, tuple(overrides)))
+        assert (run / "observe" / "masks.npy").exists() and (run / "ingest.done.json").exists()
+        assert not (run / "optim").exists() and not (run / "optimize.done.json").exists()
+        return {"chamfer_x1000": 2.0 if which == "estimate" else 1.0}
+
+    monkeypatch.setattr(masks, "_fit", fit)
+    res = {"tag": "s", "category": "chair", "mean_iou": 0.9}
+    out = masks.reconstruct(res, tmp_path, "sp", ["observation=silhouette_photometric"])
+    assert calls == [("s-sp", "estimate", ("observation=silhouette_photometric",)),
+                     ("s-true-sp", "given", ("observation=silhouette_photometric",))]
+    assert masks._ratio(out) == 2.0 and (base / "iou-sp.json").exists()
+    assert (base / "iou.json").read_text() == "{}"  # the default's figures untouched
+    assert masks.reconstruct(res, tmp_path, "sp", ["observation=silhouette_photometric"]) == out and len(calls) == 2

@@ -2,6 +2,7 @@
 
     python -m pipeline.experiments.masks [--scenes handheld pmo_ground] [--categories chair table car]
                                          [--n 5] [--cameras given|intrinsics] [--out docs/masks] [--work outputs/masks]
+                                         [--reconstruct [--variant NAME -- dist-recon overrides ...]]
 
 For each scene preset, category and the first ``--n`` held-out seeds of its prior
 (``source.test_seeds``), the simulator makes the scene (``--cameras given``: the true cameras,
@@ -14,12 +15,18 @@ Writes ``<out>.md`` (means per preset and category, and overall) and ``<out>.jso
 ``--reconstruct``: each scene is also reconstructed twice, from the estimated masks (the same
 run, every stage after observe) and from the simulator's masks (``<tag>-true``), and the
 table gives both Chamfers x1000 and their ratio (the issue's target: at most 1.3x).
+``--variant NAME -- overrides``: the two reconstructions run with those ``dist-recon``
+overrides instead (``observation=silhouette_photometric``, say), in ``<tag>-NAME`` and
+``<tag>-true-NAME``, each started from a copy of the scene's ingest, poses and observe stages,
+so the masks are the same ones; the figures go to ``iou-NAME.json``.
 ``--jobs``: scenes side by side (one thread each).
 """
 from __future__ import annotations
 
 import argparse
 import json
+import shutil
+import sys
 import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
@@ -67,10 +74,10 @@ def one(scene_name: str, category: str, seed: int, cameras: str, work: Path) -> 
     return res
 
 
-def _fit(scene: Path, run: Path, category: str, masks: str, log: Path) -> dict:
+def _fit(scene: Path, run: Path, category: str, masks: str, log: Path, overrides: list[str]) -> dict:
     """One whole ``dist-recon`` of ``scene`` with ``observe.masks=masks``: its figures."""
     rc = run_logged([tool("dist-recon"), str(scene), f"prior={category}", f"workdir={run}", f"observe.masks={masks}",
-                     "threads=1"], log)
+                     "threads=1", *overrides], log)
     if rc or not (run / "report.json").exists():
         return {"failed": f"dist-recon {masks}"}
     rep = json.loads((run / "report.json").read_text())
@@ -78,17 +85,37 @@ def _fit(scene: Path, run: Path, category: str, masks: str, log: Path) -> dict:
             "chamfer_comp": rep["chamfer_comp_x1000"], "fit_iou": rep["stages"]["optimize"].get("mean_iou")}
 
 
-def reconstruct(res: dict, work: Path) -> dict:
+# What a variant's run folder keeps of the scene's first run: the stages up to observe.
+_LATER = {"init.json", "optim", "align.done.json", "optimize.done.json", "export.done.json", "evaluate.done.json"}
+
+
+def _seed_run(src: Path, dst: Path) -> None:
+    """``dst`` as a copy of ``src``'s ingest, poses and observe stages (once; a rerun resumes)."""
+    if src.is_dir() and not dst.exists():
+        shutil.copytree(src, dst, ignore=lambda d, names: [n for n in names if Path(d) == src and n in _LATER])
+
+
+def reconstruct(res: dict, work: Path, variant: str = "", overrides: list[str] = ()) -> dict:
     """``res`` with the Chamfers of the fits from the estimated and the true masks (kept in
-    ``iou.json``, so a rerun reads them back)."""
-    if "mean_iou" not in res or "recon" in res:
+    ``iou.json``, or ``iou-<variant>.json``, so a rerun reads them back)."""
+    if "mean_iou" not in res:
         return res
     tag = res["tag"]
     scene, log = work / "scenes" / tag, work / "logs" / f"{tag}.log"
-    est = _fit(scene, work / "runs" / tag, res["category"], "estimate", log)
-    true = _fit(scene, work / "runs" / f"{tag}-true", res["category"], "given", log)
-    res = {**res, "recon": {"estimated": est, "true": true}}
-    (work / "runs" / tag / "iou.json").write_text(json.dumps(res))
+    kept = work / "runs" / tag / (f"iou-{variant}.json" if variant else "iou.json")
+    if kept.exists():
+        res = json.loads(kept.read_text())
+    if "recon" in res:
+        return res
+    runs = {"estimated": work / "runs" / tag, "true": work / "runs" / f"{tag}-true"}
+    if variant:
+        runs = {k: r.with_name(f"{r.name}-{variant}") for k, r in runs.items()}
+        for r in runs.values():
+            _seed_run(work / "runs" / tag, r)
+    est = _fit(scene, runs["estimated"], res["category"], "estimate", log, list(overrides))
+    true = _fit(scene, runs["true"], res["category"], "given", log, list(overrides))
+    res = {**res, "recon": {"estimated": est, "true": true}, **({"overrides": list(overrides)} if variant else {})}
+    kept.write_text(json.dumps(res))
     return res
 
 
@@ -107,12 +134,18 @@ def _groups(rows: list[dict], args):
                 yield s, label, g
 
 
+def _variant_args(args) -> str:
+    if not getattr(args, "variant", ""):
+        return ""
+    return f" --variant {args.variant} -- {' '.join(args.overrides)}"
+
+
 def table(rows: list[dict], args) -> str:
     ok = [r for r in rows if "mean_iou" in r]
     lines = ["# Estimated masks against the simulator's", "",
              f"`python -m pipeline.experiments.masks --scenes {' '.join(args.scenes)} --categories "
              f"{' '.join(args.categories)} --n {args.n} --cameras {args.cameras}"
-             f"{' --reconstruct' if getattr(args, 'reconstruct', False) else ''} --out {args.out}`", "",
+             f"{' --reconstruct' if getattr(args, 'reconstruct', False) else ''} --out {args.out}{_variant_args(args)}`", "",
              "Mean over views of the IoU with the true mask, per scene, then the mean of the scenes.", "",
              "| preset | category | scenes | mean IoU | worst scene | worst view |", "|---|---|---|---|---|---|"]
     for s, label, g in _groups(ok, args):
@@ -120,7 +153,8 @@ def table(rows: list[dict], args) -> str:
                      f"{fmt(min(r['mean_iou'] for r in g))} | {fmt(min(r['min_iou'] for r in g))} |")
     fits = [r for r in ok if _ratio(r) is not None]
     if fits:
-        lines += ["", "Reconstructed (`--reconstruct`: every stage after observe, with dist-recon's defaults) from the estimated "
+        how = f"with `{' '.join(args.overrides)}`" if getattr(args, "overrides", None) else "with dist-recon's defaults"
+        lines += ["", f"Reconstructed (`--reconstruct`: every stage after observe, {how}) from the estimated "
                       "and from the true masks: median Chamfer x1000 of the scenes, and the median of their ratios "
                       "(target: at most 1.3).", "",
                   "| preset | category | scenes | true masks | estimated | ratio of medians | median ratio | worst ratio |",
@@ -145,6 +179,8 @@ def table(rows: list[dict], args) -> str:
 
 
 def main(argv=None) -> None:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    overrides = argv[argv.index("--") + 1:] if "--" in argv else []
     ap = argparse.ArgumentParser(prog="python -m pipeline.experiments.masks", description=__doc__.split("\n\n")[0])
     ap.add_argument("--scenes", nargs="+", default=["handheld", "pmo_ground"])
     ap.add_argument("--categories", nargs="+", default=["chair", "table", "car"])
@@ -153,8 +189,13 @@ def main(argv=None) -> None:
     ap.add_argument("--out", default="docs/masks")
     ap.add_argument("--work", default="outputs/masks")
     ap.add_argument("--reconstruct", action="store_true", help="also reconstruct from estimated and from true masks")
+    ap.add_argument("--variant", default="", help="name of the dist-recon overrides given after --: the "
+                                                  "reconstructions run with them, in runs of their own")
     ap.add_argument("--jobs", type=int, default=1, help="scenes side by side (one thread each)")
-    args = ap.parse_args(argv)
+    args = ap.parse_args(argv[: argv.index("--")] if "--" in argv else argv)
+    if overrides and not args.variant:
+        ap.error("overrides after -- need --variant NAME (their runs and figures are kept apart)")
+    args.overrides = overrides
     cells = []
     for c in args.categories:
         seeds = list(OmegaConf.load(MODELS / c / "config.yaml").prior.source.test_seeds)
@@ -163,7 +204,7 @@ def main(argv=None) -> None:
 
     def cell(job):
         res = one(*job, args.cameras, Path(args.work))
-        res = reconstruct(res, Path(args.work)) if args.reconstruct else res
+        res = reconstruct(res, Path(args.work), args.variant, overrides) if args.reconstruct else res
         print(f"{res['tag']}: {fmt(res.get('mean_iou'))}"
               + (f", Chamfer ratio {fmt(_ratio(res), 2)}" if _ratio(res) is not None else ""), flush=True)
         return res
