@@ -145,7 +145,8 @@ def table(rows: list[dict], args) -> str:
     lines = ["# Estimated masks against the simulator's", "",
              f"`python -m pipeline.experiments.masks --scenes {' '.join(args.scenes)} --categories "
              f"{' '.join(args.categories)} --n {args.n} --cameras {args.cameras}"
-             f"{' --reconstruct' if getattr(args, 'reconstruct', False) else ''} --out {args.out}{_variant_args(args)}`", "",
+             f"{' --reconstruct' if getattr(args, 'reconstruct', False) else ''}"
+             f"{' --only ' + ' '.join(args.only) if getattr(args, 'only', None) else ''} --out {args.out}{_variant_args(args)}`", "",
              "Mean over views of the IoU with the true mask, per scene, then the mean of the scenes.", "",
              "| preset | category | scenes | mean IoU | worst scene | worst view |", "|---|---|---|---|---|---|"]
     for s, label, g in _groups(ok, args):
@@ -191,6 +192,8 @@ def main(argv=None) -> None:
     ap.add_argument("--reconstruct", action="store_true", help="also reconstruct from estimated and from true masks")
     ap.add_argument("--variant", default="", help="name of the dist-recon overrides given after --: the "
                                                   "reconstructions run with them, in runs of their own")
+    ap.add_argument("--only", nargs="+", default=None, metavar="TAG",
+                    help="of those scenes, only these (<preset>-<category>-<seed>, e.g. handheld-chair-10000)")
     ap.add_argument("--jobs", type=int, default=1, help="scenes side by side (one thread each)")
     args = ap.parse_args(argv[: argv.index("--")] if "--" in argv else argv)
     if overrides and not args.variant:
@@ -201,6 +204,8 @@ def main(argv=None) -> None:
         seeds = list(OmegaConf.load(MODELS / c / "config.yaml").prior.source.test_seeds)
         seeds = list(range(seeds[0], seeds[1])) if len(seeds) == 2 else seeds  # a [start, stop) range
         cells += [(s, c, int(seed)) for s in args.scenes for seed in seeds[: args.n]]
+    if args.only:
+        cells = [cl for cl in cells if f"{cl[0]}-{cl[1]}-{cl[2]:05d}" in args.only]
 
     def cell(job):
         res = one(*job, args.cameras, Path(args.work))
