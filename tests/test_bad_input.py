@@ -173,7 +173,8 @@ def _run_until(args, ckpt, at_least: int, sig) -> tuple[int, str]:
             pass
         time.sleep(0.1)
     proc.send_signal(sig)
-    _, err = proc.communicate(timeout=60)
+    # Generous: beside four other jobs on two cores a run once took over 60 s to exit after the signal.
+    _, err = proc.communicate(timeout=240)
     return proc.returncode, err
 
 
