@@ -181,7 +181,7 @@ def _run_until(args, ckpt, at_least: int, sig) -> tuple[int, str]:
 def test_ctrl_c_is_one_line_and_exit_130(scene, tmp_path):  # noqa: F811
     src, prior = scene
     work = tmp_path / "w"
-    rc, err = _run_until([src, f"prior_dir={prior}", f"workdir={work}", *FAST, "optim.iters=400",
+    rc, err = _run_until([src, f"prior_dir={prior}", f"workdir={work}", *FAST, "optim.iters=4000",
                           "optim.ckpt_every=2"], work / "optim" / "ckpt.pt", 2, signal.SIGINT)
     lines = [ln for ln in err.splitlines() if ln.strip()]
     assert rc == 130 and "Traceback" not in err and len(lines) == 1 and "interrupted" in lines[0], err
