@@ -27,6 +27,14 @@ def test_shape_counts_one_for_all_or_one_each():
         shape_counts(["chair", "plane", "car"], [10, 5])
 
 
+def test_overrides_after_the_double_dash_go_to_the_runs():
+    from pipeline.experiments.common import split_overrides
+
+    assert split_overrides(["--n", "3", "--", "threads=1", "optim.iters=5"]) == (["--n", "3"], ["threads=1", "optim.iters=5"])
+    assert split_overrides(["--n", "3"]) == (["--n", "3"], [])
+    assert split_overrides(["--"]) == ([], [])
+
+
 def test_real_meshes_get_rows_of_their_own():
     runs = [_run("chair", "true cameras", 0.4, 100), _run("chair", "true cameras", 0.8, 100)]
     real = [dict(_run("chair", m, c, 150), shape=name, real=True, mean_iou=0.9)

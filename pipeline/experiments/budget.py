@@ -23,7 +23,7 @@ import sys
 from pathlib import Path
 
 from ..pictures import save_figure
-from .common import fmt, run_logged, tool
+from .common import fmt, run_logged, split_overrides, tool
 
 COLUMNS = ["rays", "steps", "seed", "chamfer_x1000", "mean_iou", "queries", "optimize_seconds"]
 GRID = ["1024x100", "1024x150", "1024x200", "1024x300", "2048x100", "2048x150", "2048x200", "2048x300", "4096x150"]
@@ -111,8 +111,8 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--work", default="outputs/budget")
     ap.add_argument("--out", default="docs/budget")
     argv = sys.argv[1:] if argv is None else list(argv)
-    cut = argv.index("--") if "--" in argv else len(argv)
-    a = ap.parse_args(argv[:cut])
+    own, overrides = split_overrides(argv)
+    a = ap.parse_args(own)
     cells = []
     for g in a.grid:
         try:
@@ -121,7 +121,7 @@ def main(argv: list[str] | None = None) -> None:
             ap.error(f"--grid {g}: expected RAYSxSTEPS, e.g. 2048x150")
         cells.append((rays, steps))
     inp, work, out = Path(a.input), Path(a.work), Path(a.out)
-    extra = [f"threads={a.threads}", *argv[cut + 1:]]
+    extra = [f"threads={a.threads}", *overrides]
     base = work / "base"
     for stage in ("ingest", "poses", "observe", "align"):
         _recon(inp, base, [*extra, f"only={stage}"], work / "logs" / "base.log")

@@ -19,6 +19,12 @@ def run_logged(cmd: list[str], log: Path) -> int:
         return subprocess.run(cmd, stdout=f, stderr=subprocess.STDOUT).returncode
 
 
+def split_overrides(argv: list[str]) -> tuple[list[str], list[str]]:
+    """An experiment's own arguments and, after ``--``, the dist-recon overrides for its runs."""
+    cut = argv.index("--") if "--" in argv else len(argv)
+    return list(argv[:cut]), list(argv[cut + 1:])
+
+
 def tool(name: str) -> str:
     """The path of one of our command-line tools (dist-sim, dist-recon, ...) in this environment."""
     return str(Path(sys.executable).parent / name)

@@ -37,11 +37,16 @@ from omegaconf import OmegaConf
 
 from ..formats import read_cameras, read_mask
 from ..priors.load import MODELS
-from .common import fmt, median, run_logged, tool
+from .common import fmt, median, run_logged, split_overrides, tool
+
+
+def _scene_tag(scene_name: str, category: str, seed: int) -> str:
+    """A scene's name, as ``--only`` takes it (``handheld-chair-10000``)."""
+    return f"{scene_name}-{category}-{seed:05d}"
 
 
 def one(scene_name: str, category: str, seed: int, cameras: str, work: Path) -> dict:
-    tag = f"{scene_name}-{category}-{seed:05d}-{cameras}"
+    tag = f"{_scene_tag(scene_name, category, seed)}-{cameras}"
     scene, run = work / "scenes" / tag, work / "runs" / tag
     done = run / "iou.json"
     if done.exists():
@@ -181,7 +186,7 @@ def table(rows: list[dict], args) -> str:
 
 def main(argv=None) -> None:
     argv = list(sys.argv[1:] if argv is None else argv)
-    overrides = argv[argv.index("--") + 1:] if "--" in argv else []
+    own, overrides = split_overrides(argv)
     ap = argparse.ArgumentParser(prog="python -m pipeline.experiments.masks", description=__doc__.split("\n\n")[0])
     ap.add_argument("--scenes", nargs="+", default=["handheld", "pmo_ground"])
     ap.add_argument("--categories", nargs="+", default=["chair", "table", "car"])
@@ -195,7 +200,7 @@ def main(argv=None) -> None:
     ap.add_argument("--only", nargs="+", default=None, metavar="TAG",
                     help="of those scenes, only these (<preset>-<category>-<seed>, e.g. handheld-chair-10000)")
     ap.add_argument("--jobs", type=int, default=1, help="scenes side by side (one thread each)")
-    args = ap.parse_args(argv[: argv.index("--")] if "--" in argv else argv)
+    args = ap.parse_args(own)
     if overrides and not args.variant:
         ap.error("overrides after -- need --variant NAME (their runs and figures are kept apart)")
     args.overrides = overrides
@@ -205,7 +210,7 @@ def main(argv=None) -> None:
         seeds = list(range(seeds[0], seeds[1])) if len(seeds) == 2 else seeds  # a [start, stop) range
         cells += [(s, c, int(seed)) for s in args.scenes for seed in seeds[: args.n]]
     if args.only:
-        cells = [cl for cl in cells if f"{cl[0]}-{cl[1]}-{cl[2]:05d}" in args.only]
+        cells = [cl for cl in cells if _scene_tag(*cl) in args.only]
 
     def cell(job):
         res = one(*job, args.cameras, Path(args.work))

@@ -27,7 +27,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from ..formats import read_report
-from .common import Shape, fmt as _f, held_out, median as _median, prior_figures, run_logged as _run, tool as _bin
+from .common import Shape, fmt as _f, held_out, median as _median, prior_figures, run_logged as _run, split_overrides, tool as _bin
 
 MODES = {"true cameras": "given", "COLMAP": "intrinsics"}  # mode -> the scene's cameras setting
 
@@ -126,7 +126,7 @@ def main(argv: list[str] | None = None) -> None:
     from ..console import Bars, say
 
     argv = sys.argv[1:] if argv is None else argv
-    overrides = argv[argv.index("--") + 1:] if "--" in argv else []
+    own, overrides = split_overrides(argv)
     ap = argparse.ArgumentParser(prog="python -m pipeline.experiments.quality", description=__doc__.split("\n")[0])
     ap.add_argument("--categories", nargs="+", default=["chair", "plane", "car"])
     ap.add_argument("--n", type=int, nargs="+", default=[5],
@@ -139,7 +139,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--report-only", action="store_true", help="tabulate the finished runs; run nothing")
     ap.add_argument("--work", default="outputs/quality")
     ap.add_argument("--out", default="docs/quality")
-    a = ap.parse_args(argv[: argv.index("--")] if "--" in argv else argv)
+    a = ap.parse_args(own)
     try:
         counts = shape_counts(a.categories, a.n)
     except ValueError as e:

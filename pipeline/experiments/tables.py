@@ -57,7 +57,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from ..stages.contract import done_summary
-from .common import Shape, fmt as _f, held_out, median as _median, prior_figures, run_logged as _run, tool as _bin
+from .common import Shape, fmt as _f, held_out, median as _median, prior_figures, run_logged as _run, split_overrides, tool as _bin
 
 NAMES = ("sparse_depth", "camera", "renderer", "video")
 LEVELS, QUICK_LEVELS = ["dense", "50%", "10%", "100", "50", "20"], ["dense", "100", "20"]
@@ -611,7 +611,7 @@ def main(argv: list[str] | None = None) -> int:
         print((Path(argv[1]) / "summary.md").read_text(), end="")
         say(f"{len(rows)} jobs: {Path(argv[1]) / 'summary.csv'}")
         return 0
-    overrides = argv[argv.index("--") + 1:] if "--" in argv else []
+    own, overrides = split_overrides(argv)
     ap = argparse.ArgumentParser(prog="dist-tables", description=__doc__.split("\n")[0],
                                  epilog="Details: docs/tables.md", formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("name", choices=[*NAMES, "all"])
@@ -631,7 +631,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--colmap-methods", nargs="*", choices=list(VIDEO_METHODS),
                     help="video: the methods also run on COLMAP's cameras (default: all; --quick: dist_mask; none: true only)")
     ap.add_argument("--sim", nargs="+", default=[], metavar="KEY=VALUE", help="dist-sim overrides for every scene")
-    a = ap.parse_args(argv[: argv.index("--")] if "--" in argv else argv)
+    a = ap.parse_args(own)
     a.out = a.out or ("docs/tables/quick" if a.quick else "docs/tables")
     cmd = "dist-tables " + " ".join(argv)
     names = ["renderer", "sparse_depth", "camera", "video"] if a.name == "all" else [a.name]
