@@ -162,8 +162,12 @@ def test_frames_without_pose_are_a_warning_in_the_summary(scene, tmp_path):  # n
 
 def _run_until(args, ckpt, at_least: int, sig) -> tuple[int, str]:
     """Start dist-recon, send ``sig`` once its checkpoint has reached ``at_least`` steps."""
+    # SIGINT delivered as Ctrl-C in a terminal delivers it: a suite started in the background (nohup, `&`) ignores
+    # SIGINT, its children inherit that, and Python then installs no KeyboardInterrupt handler;
+    # the signal was lost and the run went on (two failed CI runs in session 21).
     proc = subprocess.Popen([str(BIN / "dist-recon"), *map(str, args), "threads=1"], stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, text=True)
+                            stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     t0 = time.time()
     while time.time() - t0 < 240 and proc.poll() is None:
         try:
@@ -173,8 +177,11 @@ def _run_until(args, ckpt, at_least: int, sig) -> tuple[int, str]:
             pass
         time.sleep(0.1)
     proc.send_signal(sig)
-    # Generous: beside four other jobs on two cores a run once took over 60 s to exit after the signal.
-    _, err = proc.communicate(timeout=240)
+    try:
+        _, err = proc.communicate(timeout=240)
+    except subprocess.TimeoutExpired:
+        proc.kill()  # not left running its 4,000 steps beside the rest of the suite
+        raise
     return proc.returncode, err
 
 
