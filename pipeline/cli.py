@@ -22,7 +22,8 @@ Common overrides: prior=chair (or prior_dir=<folder>)  optim.iters=200  optim.tr
   optim.refine_cameras=true (per-camera pose updates; export and evaluate use them)
   threads=1 (torch threads; default: what a launcher leaves the job, else every core)
   observation=silhouette|depth|silhouette_depth|photometric|silhouette_photometric (what the
-    fit compares with; default: the masks and depth the input has)
+    fit compares with; default: the masks and depth the input has, and beside masks without
+    depth DIST's colour warp at optim.w_photo=0.03)
   method=deepsdf (DeepSDF's fit to the depth points)
   method=lin (a Lin et al.-style photometric mesh fit; lin.w_mask=1 adds the silhouette;
     lin.variant=vertices frees the vertices)

@@ -62,6 +62,21 @@ def test_observation_modes_set_what_the_fit_uses():
     assert compose("recon", base).observe.masks == "auto"  # no mode: everything the input has
 
 
+def test_the_warp_by_default_only_beside_masks_of_colour_frames_without_depth():
+    from pipeline.stages.optimize import AUTO_PHOTO, photo_weight
+
+    auto = compose("recon", ["input=/x", "workdir=/y"])
+    assert auto.optim.w_photo is None
+    assert photo_weight(auto, colour=True, masks=True, depth=False, views=40) == AUTO_PHOTO > 0
+    for off in ({"colour": False}, {"masks": False}, {"depth": True}, {"views": 1}):
+        assert photo_weight(auto, **{"colour": True, "masks": True, "depth": False, "views": 40, **off}) == 0
+    for o, w in (("silhouette", 0.0), ("silhouette_depth", 0.0), ("photometric", 1.0)):  # a mode says what it uses
+        cfg = compose("recon", ["input=/x", "workdir=/y", f"observation={o}"])
+        assert photo_weight(cfg, colour=True, masks=True, depth=False, views=40) == w
+    given = compose("recon", ["input=/x", "workdir=/y", "optim.w_photo=0.2"])
+    assert photo_weight(given, colour=True, masks=False, depth=True, views=2) == 0.2
+
+
 def test_deepsdf_method_and_depth_only_on_one_view(single, tmp_path):  # noqa: F811
     src, prior = single
     r = _cli(src, f"prior_dir={prior}", f"workdir={tmp_path / 'd'}", *FAST, *GIVEN, "method=deepsdf", "deepsdf.iters=30")

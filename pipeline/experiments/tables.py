@@ -28,8 +28,8 @@ object over rotating photo panoramas) with its true cameras, and as the ``pmo_gr
 every one a plain ``dist-recon`` run with the same alignment start (align.source=search on
 the masks: deterministic, so every method starts from the same similarity): ``lin``
 (``method=lin``, colour only), ``lin_mask`` (and a silhouette term), ``dist_photo`` (DIST's
-warp alone, ``observation=photometric``), ``dist_mask`` (the default silhouette fit),
-``dist_mask_photo`` (silhouette and warp), and the prior's ``ceiling``. Chamfer x1000 as the
+warp alone, ``observation=photometric``), ``dist_mask`` (the silhouette alone,
+``observation=silhouette``), ``dist_mask_photo`` (silhouette and warp at 0.1), and the prior's ``ceiling``. Chamfer x1000 as the
 sum and each direction (accuracy: reconstruction to truth; completeness: truth to
 reconstruction), seconds per video.
 
@@ -81,7 +81,10 @@ CAMERA_FIT = ["align.source=given", "align.init_file=fixed_shape.json", "optim.f
 VIDEO_CATEGORIES = ["chair", "plane", "car"]
 VIDEO_METHODS = {"lin": ["method=lin"], "lin_mask": ["method=lin", "lin.w_mask=1"],
                  "dist_photo": ["observation=photometric", "observe.masks=given"],  # masks place it, the fit ignores them
-                 "dist_mask": [], "dist_mask_photo": ["observation=silhouette_photometric"]}
+                 # the masks alone, and the warp at the weight the record was made with: pinned,
+                 # since by default the warp joins the masks at 0.03 (optim.w_photo: None)
+                 "dist_mask": ["observation=silhouette"],
+                 "dist_mask_photo": ["observation=silhouette_photometric", "optim.w_photo=0.1"]}
 VIDEO_BASE = [*LEAN]
 VIDEO_COLUMNS = ["category", "shape", "method", "cameras", "chamfer_x1000", "chamfer_acc", "chamfer_comp", "seconds"]
 SPARSE_COLUMNS = ["category", "shape", "method", "level", "chamfer_x1000", "seconds"]

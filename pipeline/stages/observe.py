@@ -119,7 +119,7 @@ def _estimate(cfg, workdir: Path, cams, progress) -> tuple[np.ndarray, dict]:
 def _observe(cfg, frames: list[dict], mfiles, dfiles, size_src, size, workdir: Path, cams, source,
              progress=None) -> dict:
     src = Path(cfg.input)
-    colour_only = cfg.method == "lin" or cfg.optim.w_photo > 0  # frames compared with each other
+    colour_only = cfg.method == "lin" or (cfg.optim.w_photo or 0) > 0  # frames compared with each other
     if not (mfiles or dfiles or colour_only or source == "estimate"):
         raise InputError(src, "no masks/ and no depth/: nothing to fit the shape to (observation=photometric "
                               "fits the colours alone)")

@@ -2,9 +2,10 @@
 
 Adam on the losses the observations allow: DIST's silhouette loss where masks exist, the
 depth loss where depth exists (only with given, metric poses: COLMAP's world has no metric
-scale), DIST's photometric warp to each view's nearest neighbour with ``w_photo`` > 0 (colour
-at the rendered points against the neighbour's frame where the neighbour's render agrees on
-the depth), and the code regulariser.
+scale), DIST's photometric warp to each view's nearest neighbour (colour at the rendered
+points against the neighbour's frame where the neighbour's render agrees on the depth; by
+default beside the masks of colour frames without depth, ``photo_weight``), and the code
+regulariser.
 
 Each step renders ``views_per_step`` random views with the ``optim.tracer`` settings:
 ``rays_per_view`` pixels of the full frames, ``boundary_frac`` of them drawn from a band
@@ -86,6 +87,19 @@ RESUME_FILES = (CKPT, CKPT_PREV)  # what force=[optimize] deletes so that it sta
 CKPT_LAYOUT = 5  # bumped when the checkpoint's content changes (5: the start code's choice)
 
 
+AUTO_PHOTO = 0.03  # the warp's weight by default (docs/reconstruction.md, "The warp by default")
+
+
+def photo_weight(cfg, colour: bool, masks: bool, depth: bool, views: int) -> float:
+    """The photometric warp's weight: ``optim.w_photo`` where set, else AUTO_PHOTO for colour
+    frames fitted to masks without depth (two views or more: the warp needs a partner), else 0.
+    Beside the masks the warp keeps surface they cannot see (a backrest between its slats);
+    with depth the depth does that, and metric depth beats colour."""
+    if cfg.optim.w_photo is not None:
+        return float(cfg.optim.w_photo)
+    return AUTO_PHOTO if colour and masks and not depth and views >= 2 else 0.0
+
+
 class Problem:
     """Views, observations and the prior at the optimisation's image size."""
 
@@ -116,7 +130,9 @@ class Problem:
         self.band = outline_band(masks) if masks is not None else None
         # Pixels with depth, so that a step sees sparse depth (20 points of 77K pixels) at all.
         self.depth_pix = [np.flatnonzero(d > 0) for d in depth] if self.use_depth else None
-        self.use_photo = cfg.optim.w_photo > 0
+        self.w_photo = photo_weight(cfg, read_frame_index(workdir).colour, self.masks is not None, self.use_depth,
+                                    len(self.names))
+        self.use_photo = self.w_photo > 0
         if self.use_photo:
             if not read_frame_index(workdir).colour:
                 raise InputError("optim.w_photo", "the photometric term needs colour frames; this input has depth "
@@ -216,7 +232,7 @@ class Problem:
             full = pix is not None
             img2 = self.full_rgb[v2] if full else self.small_rgb[v2]
             cam2c = self.views(self.full_cams, v2, delta) if full else cam2
-            terms["photo"] = self.cfg.optim.w_photo * losses.warp_loss(out, cam2c, rgb, img2, depth2)
+            terms["photo"] = self.w_photo * losses.warp_loss(out, cam2c, rgb, img2, depth2)
         if delta is not None:  # pose updates stay small: SfM is right up to noise
             terms["cameras"] = self.cfg.optim.w_cam * delta.pow(2).sum(1).mean()
         iou = float("nan") if mask is None else dc.iou(out.hit if sure is None else out.hit & sure, mask)
@@ -508,7 +524,7 @@ def _optimize(cfg, workdir: Path, key: str, progress) -> dict:
         (workdir / REFINED_CAMERAS).unlink(missing_ok=True)  # from an earlier run with refine_cameras
     write_result(workdir, code, Similarity.of(sim), **result)
     return {"iters": cfg.optim.iters, "final_loss": result["final_loss"], "mean_iou": result["mean_iou_all_views"],
-            "used_depth": prob.use_depth, "warnings": notes}
+            "used_depth": prob.use_depth, "photo_weight": prob.w_photo, "warnings": notes}
 
 
 def run(cfg, workdir: Path, progress=None) -> StageResult:
