@@ -162,9 +162,10 @@ def test_frames_without_pose_are_a_warning_in_the_summary(scene, tmp_path):  # n
 
 def _run_until(args, ckpt, at_least: int, sig) -> tuple[int, str]:
     """Start dist-recon, send ``sig`` once its checkpoint has reached ``at_least`` steps."""
-    # SIGINT delivered as Ctrl-C in a terminal delivers it: a suite started in the background (nohup, `&`) ignores
-    # SIGINT, its children inherit that, and Python then installs no KeyboardInterrupt handler;
-    # the signal was lost and the run went on (two failed CI runs in session 21).
+    # SIGINT handled as after Ctrl-C in a terminal: a suite started in the background (nohup,
+    # `&`) ignores SIGINT, its children inherit that, and Python then installs no
+    # KeyboardInterrupt handler; the signal was lost and the run went on (two failed CI runs in
+    # session 21).
     proc = subprocess.Popen([str(BIN / "dist-recon"), *map(str, args), "threads=1"], stdout=subprocess.DEVNULL,
                             stderr=subprocess.PIPE, text=True,
                             preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))

@@ -29,9 +29,9 @@ every one a plain ``dist-recon`` run with the same alignment start (align.source
 the masks: deterministic, so every method starts from the same similarity): ``lin``
 (``method=lin``, colour only), ``lin_mask`` (and a silhouette term), ``dist_photo`` (DIST's
 warp alone, ``observation=photometric``), ``dist_mask`` (the silhouette alone,
-``observation=silhouette``), ``dist_mask_photo`` (silhouette and warp at 0.1), and the prior's ``ceiling``. Chamfer x1000 as the
-sum and each direction (accuracy: reconstruction to truth; completeness: truth to
-reconstruction), seconds per video.
+``observation=silhouette``), ``dist_mask_photo`` (silhouette and warp at 0.1), and the
+prior's ``ceiling``. Chamfer x1000 as the sum and each direction (accuracy: reconstruction to
+truth; completeness: truth to reconstruction), seconds per video.
 
 ``renderer``: ``dist-bench renderer`` (DIST's feedforward table).
 

@@ -130,11 +130,11 @@ class Problem:
         self.band = outline_band(masks) if masks is not None else None
         # Pixels with depth, so that a step sees sparse depth (20 points of 77K pixels) at all.
         self.depth_pix = [np.flatnonzero(d > 0) for d in depth] if self.use_depth else None
-        self.w_photo = photo_weight(cfg, read_frame_index(workdir).colour, self.masks is not None, self.use_depth,
-                                    len(self.names))
+        colour = read_frame_index(workdir).colour
+        self.w_photo = photo_weight(cfg, colour, self.masks is not None, self.use_depth, len(self.names))
         self.use_photo = self.w_photo > 0
         if self.use_photo:
-            if not read_frame_index(workdir).colour:
+            if not colour:  # only a weight given can ask for it here
                 raise InputError("optim.w_photo", "the photometric term needs colour frames; this input has depth "
                                                   "or masks alone")
             self._photometric(workdir)
