@@ -74,3 +74,29 @@ def test_a_masks_variant_starts_from_the_observe_stage_and_resumes(tmp_path, mon
     assert masks._ratio(out) == 2.0 and (base / "iou-sp.json").exists()
     assert (base / "iou.json").read_text() == "{}"  # the default's figures untouched
     assert masks.reconstruct(res, tmp_path, "sp", ["observation=silhouette_photometric"]) == out and len(calls) == 2
+
+
+def test_masks_sides_run_one_fit_and_a_rerun_adds_the_other(tmp_path, monkeypatch):
+    """``--sides estimated``: only that fit runs; the table shows it without a ratio; a later
+    run for both sides keeps it and fits the true masks alone."""
+    from argparse import Namespace
+
+    from pipeline.experiments import masks
+
+    (tmp_path / "runs" / "s").mkdir(parents=True)
+    calls = []
+
+    def fit(scene, run, category, which, log, overrides):
+        calls.append(which)
+        return {"chamfer_x1000": 3.0 if which == "estimate" else 2.0}
+
+    monkeypatch.setattr(masks, "_fit", fit)
+    res = {"tag": "s", "scene": "pmo_ground", "category": "chair", "mean_iou": 0.9, "min_iou": 0.8,
+           "observe_seconds": 1.0}
+    one = masks.reconstruct(res, tmp_path, sides=("estimated",))
+    assert calls == ["estimate"] and masks._ratio(one) is None
+    args = Namespace(scenes=["pmo_ground"], categories=["chair"], n=1, cameras="given", reconstruct=True,
+                     sides=["estimated"], only=None, out="o", variant="", overrides=[])
+    assert "| s | 0.900 | n/a | 3.000 | n/a |" in masks.table([one], args)
+    both = masks.reconstruct(res, tmp_path)
+    assert calls == ["estimate", "given"] and masks._ratio(both) == 1.5

@@ -67,14 +67,17 @@ def test_the_warp_by_default_only_beside_masks_of_colour_frames_without_depth():
 
     auto = compose("recon", ["input=/x", "workdir=/y"])
     assert auto.optim.w_photo is None
-    assert photo_weight(auto, colour=True, masks=True, depth=False, views=40) == AUTO_PHOTO > 0
-    for off in ({"colour": False}, {"masks": False}, {"depth": True}, {"views": 1}):
-        assert photo_weight(auto, **{"colour": True, "masks": True, "depth": False, "views": 40, **off}) == 0
+    assert photo_weight(auto, colour=True, masks="given", depth=False, views=40) == AUTO_PHOTO["given"] > 0
+    # Estimated masks lean on the colours more than given ones.
+    assert photo_weight(auto, colour=True, masks="estimated", depth=False, views=40) > AUTO_PHOTO["given"]
+    for off in ({"colour": False}, {"masks": None}, {"depth": True}, {"views": 1}):
+        for source in ("given", "estimated"):
+            assert photo_weight(auto, **{"colour": True, "masks": source, "depth": False, "views": 40, **off}) == 0
     for o, w in (("silhouette", 0.0), ("silhouette_depth", 0.0), ("photometric", 1.0)):  # a mode says what it uses
         cfg = compose("recon", ["input=/x", "workdir=/y", f"observation={o}"])
-        assert photo_weight(cfg, colour=True, masks=True, depth=False, views=40) == w
+        assert photo_weight(cfg, colour=True, masks="estimated", depth=False, views=40) == w
     given = compose("recon", ["input=/x", "workdir=/y", "optim.w_photo=0.2"])
-    assert photo_weight(given, colour=True, masks=False, depth=True, views=2) == 0.2
+    assert photo_weight(given, colour=True, masks=None, depth=True, views=2) == 0.2
 
 
 def test_deepsdf_method_and_depth_only_on_one_view(single, tmp_path):  # noqa: F811

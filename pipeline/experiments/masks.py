@@ -19,7 +19,8 @@ table gives both Chamfers x1000 and their ratio (the issue's target: at most 1.3
 overrides instead (``observation=silhouette_photometric``, say), in ``<tag>-NAME`` and
 ``<tag>-true-NAME``, each started from a copy of the scene's ingest, poses and observe stages,
 so the masks are the same ones; the figures go to ``iou-NAME.json``.
-``--jobs``: scenes side by side (one thread each).
+``--sides estimated`` (or ``true``): only that fit (a variant's control, say); a rerun adds
+the other. ``--jobs``: scenes side by side (one thread each).
 """
 from __future__ import annotations
 
@@ -100,9 +101,11 @@ def _seed_run(src: Path, dst: Path) -> None:
         shutil.copytree(src, dst, ignore=lambda d, names: [n for n in names if Path(d) == src and n in _LATER])
 
 
-def reconstruct(res: dict, work: Path, variant: str = "", overrides: list[str] = ()) -> dict:
-    """``res`` with the Chamfers of the fits from the estimated and the true masks (kept in
-    ``iou.json``, or ``iou-<variant>.json``, so a rerun reads them back)."""
+def reconstruct(res: dict, work: Path, variant: str = "", overrides: list[str] = (),
+                sides: tuple[str, ...] = ("estimated", "true")) -> dict:
+    """``res`` with the Chamfers of the fits from the estimated and (or) the true masks
+    (``sides``; kept in ``iou.json``, or ``iou-<variant>.json``, so a rerun reads them back
+    and adds only the sides it lacks)."""
     if "mean_iou" not in res:
         return res
     tag = res["tag"]
@@ -110,16 +113,19 @@ def reconstruct(res: dict, work: Path, variant: str = "", overrides: list[str] =
     kept = work / "runs" / tag / (f"iou-{variant}.json" if variant else "iou.json")
     if kept.exists():
         res = json.loads(kept.read_text())
-    if "recon" in res:
+    recon = dict(res.get("recon", {}))
+    todo = [k for k in sides if k not in recon]
+    if not todo:
         return res
     runs = {"estimated": work / "runs" / tag, "true": work / "runs" / f"{tag}-true"}
     if variant:
         runs = {k: r.with_name(f"{r.name}-{variant}") for k, r in runs.items()}
-        for r in runs.values():
-            _seed_run(work / "runs" / tag, r)
-    est = _fit(scene, runs["estimated"], res["category"], "estimate", log, list(overrides))
-    true = _fit(scene, runs["true"], res["category"], "given", log, list(overrides))
-    res = {**res, "recon": {"estimated": est, "true": true}, **({"overrides": list(overrides)} if variant else {})}
+    for k in todo:
+        if variant:
+            _seed_run(work / "runs" / tag, runs[k])
+        recon[k] = _fit(scene, runs[k], res["category"], "estimate" if k == "estimated" else "given", log,
+                        list(overrides))
+    res = {**res, "recon": recon, **({"overrides": list(overrides)} if variant else {})}
     kept.write_text(json.dumps(res))
     return res
 
@@ -151,6 +157,7 @@ def table(rows: list[dict], args) -> str:
              f"`python -m pipeline.experiments.masks --scenes {' '.join(args.scenes)} --categories "
              f"{' '.join(args.categories)} --n {args.n} --cameras {args.cameras}"
              f"{' --reconstruct' if getattr(args, 'reconstruct', False) else ''}"
+             f"{' --sides ' + ' '.join(args.sides) if len(getattr(args, 'sides', ())) == 1 else ''}"
              f"{' --only ' + ' '.join(args.only) if getattr(args, 'only', None) else ''} --out {args.out}{_variant_args(args)}`", "",
              "Mean over views of the IoU with the true mask, per scene, then the mean of the scenes.", "",
              "| preset | category | scenes | mean IoU | worst scene | worst view |", "|---|---|---|---|---|---|"]
@@ -170,9 +177,13 @@ def table(rows: list[dict], args) -> str:
             ratios = [_ratio(r) for r in g]
             lines.append(f"| {s} | {label} | {len(g)} | {fmt(ch['true'])} | {fmt(ch['estimated'])} | "
                          f"{fmt(ch['estimated'] / ch['true'], 2)} | {fmt(median(ratios), 2)} | {fmt(max(ratios), 2)} |")
+    some = [r for r in ok if r.get("recon")]  # with --sides, one side may be all there is
+    if some:
+        def cf(r, k):
+            return fmt(r["recon"].get(k, {}).get("chamfer_x1000"))
         lines += ["", "| scene | masks IoU | true masks | estimated | ratio |", "|---|---|---|---|---|"]
-        lines += [f"| {r['tag']} | {fmt(r['mean_iou'])} | {fmt(r['recon']['true']['chamfer_x1000'])} | "
-                  f"{fmt(r['recon']['estimated']['chamfer_x1000'])} | {fmt(_ratio(r), 2)} |" for r in fits]
+        lines += [f"| {r['tag']} | {fmt(r['mean_iou'])} | {cf(r, 'true')} | {cf(r, 'estimated')} | "
+                  f"{fmt(_ratio(r), 2)} |" for r in some]
     if ok:
         lines += ["", f"All {len(ok)} scenes: mean IoU **{fmt(np.mean([r['mean_iou'] for r in ok]))}**, "
                       f"median observe stage {fmt(float(np.median([r['observe_seconds'] for r in ok])), 1)} s "
@@ -197,6 +208,8 @@ def main(argv=None) -> None:
     ap.add_argument("--reconstruct", action="store_true", help="also reconstruct from estimated and from true masks")
     ap.add_argument("--variant", default="", help="name of the dist-recon overrides given after --: the "
                                                   "reconstructions run with them, in runs of their own")
+    ap.add_argument("--sides", nargs="+", choices=["estimated", "true"], default=["estimated", "true"],
+                    help="with --reconstruct, the fits to run: from the estimated masks, the true ones, or both")
     ap.add_argument("--only", nargs="+", default=None, metavar="TAG",
                     help="of those scenes, only these (<preset>-<category>-<seed>, e.g. handheld-chair-10000)")
     ap.add_argument("--jobs", type=int, default=1, help="scenes side by side (one thread each)")
@@ -214,7 +227,7 @@ def main(argv=None) -> None:
 
     def cell(job):
         res = one(*job, args.cameras, Path(args.work))
-        res = reconstruct(res, Path(args.work), args.variant, overrides) if args.reconstruct else res
+        res = reconstruct(res, Path(args.work), args.variant, overrides, tuple(args.sides)) if args.reconstruct else res
         print(f"{res['tag']}: {fmt(res.get('mean_iou'))}"
               + (f", Chamfer ratio {fmt(_ratio(res), 2)}" if _ratio(res) is not None else ""), flush=True)
         return res

@@ -87,17 +87,22 @@ RESUME_FILES = (CKPT, CKPT_PREV)  # what force=[optimize] deletes so that it sta
 CKPT_LAYOUT = 5  # bumped when the checkpoint's content changes (5: the start code's choice)
 
 
-AUTO_PHOTO = 0.03  # the warp's weight by default (docs/reconstruction.md, "The warp by default")
+# The warp's weight by default, by where the masks come from (docs/reconstruction.md, "The warp
+# by default"): given masks are right, and a strong warp trades their thin parts for colour;
+# estimated ones are wrong in places (a chair's lower legs lost to the ground), where the
+# colours are the better witness.
+AUTO_PHOTO = {"given": 0.03, "estimated": 0.1}
 
 
-def photo_weight(cfg, colour: bool, masks: bool, depth: bool, views: int) -> float:
-    """The photometric warp's weight: ``optim.w_photo`` where set, else AUTO_PHOTO for colour
-    frames fitted to masks without depth (two views or more: the warp needs a partner), else 0.
-    Beside the masks the warp keeps surface they cannot see (a backrest between its slats);
-    with depth the depth does that, and metric depth beats colour."""
+def photo_weight(cfg, colour: bool, masks: str | None, depth: bool, views: int) -> float:
+    """The photometric warp's weight: ``optim.w_photo`` where set, else ``AUTO_PHOTO[masks]``
+    for colour frames fitted to masks (``masks``: "given", "estimated" or None) without depth
+    (two views or more: the warp needs a partner), else 0. Beside the masks the warp keeps
+    surface they cannot see (a backrest between its slats); with depth the depth does that,
+    and metric depth beats colour."""
     if cfg.optim.w_photo is not None:
         return float(cfg.optim.w_photo)
-    return AUTO_PHOTO if colour and masks and not depth and views >= 2 else 0.0
+    return AUTO_PHOTO[masks] if colour and masks and not depth and views >= 2 else 0.0
 
 
 class Problem:
@@ -131,7 +136,9 @@ class Problem:
         # Pixels with depth, so that a step sees sparse depth (20 points of 77K pixels) at all.
         self.depth_pix = [np.flatnonzero(d > 0) for d in depth] if self.use_depth else None
         colour = read_frame_index(workdir).colour
-        self.w_photo = photo_weight(cfg, colour, self.masks is not None, self.use_depth, len(self.names))
+        # observe writes unsure.npy beside estimated masks only.
+        source = None if self.masks is None else "estimated" if unsure is not None else "given"
+        self.w_photo = photo_weight(cfg, colour, source, self.use_depth, len(self.names))
         self.use_photo = self.w_photo > 0
         if self.use_photo:
             if not colour:  # only a weight given can ask for it here
