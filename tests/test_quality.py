@@ -67,7 +67,9 @@ def test_a_masks_variant_starts_from_the_observe_stage_and_resumes(tmp_path, mon
         return {"chamfer_x1000": 2.0 if which == "estimate" else 1.0}
 
     monkeypatch.setattr(masks, "_fit", fit)
-    res = {"tag": "s", "category": "chair", "mean_iou": 0.9}
+    # The scene's result as iou.json holds it once the default's fits ran: not the variant's.
+    res = {"tag": "s", "category": "chair", "mean_iou": 0.9, "recon": {"estimated": {"chamfer_x1000": 9.0},
+                                                                       "true": {"chamfer_x1000": 9.0}}}
     out = masks.reconstruct(res, tmp_path, "sp", ["observation=silhouette_photometric"])
     assert calls == [("s-sp", "estimate", ("observation=silhouette_photometric",)),
                      ("s-true-sp", "given", ("observation=silhouette_photometric",))]

@@ -113,6 +113,8 @@ def reconstruct(res: dict, work: Path, variant: str = "", overrides: list[str] =
     kept = work / "runs" / tag / (f"iou-{variant}.json" if variant else "iou.json")
     if kept.exists():
         res = json.loads(kept.read_text())
+    elif variant:  # ``res`` is the scene's iou.json: the default's fits are not the variant's
+        res = {k: v for k, v in res.items() if k not in ("recon", "overrides")}
     recon = dict(res.get("recon", {}))
     todo = [k for k in sides if k not in recon]
     if not todo:
