@@ -370,20 +370,65 @@ def refine_masks(frames: np.ndarray, masks: np.ndarray, hard: np.ndarray, K, R, 
     return np.stack(out)
 
 
+def _feet(occ: np.ndarray, step: float, top: float, cfg: SegmentConfig) -> list[tuple[float, np.ndarray]]:
+    """Where the hull's parts begin above the ground: (height, cells [A, B] bool) of each part.
+
+    ``occ`` [L, A, B] is the hull on a grid of ``step`` in the ground's frame, level 0 on the
+    ground. Going up level by level, a connected part of a level that lies over nothing of the
+    levels below starts a foot (a leg's end, the bottom of a ball; four cells at least, and
+    parts a cell apart count as one: a level's voxels are a noisy slice); the foot's cells are
+    what its part covers over the next ``contact_slab`` of the height above it, up to where it
+    joins a part four times its size (a leg's slab took in the seat the leg holds up, and the
+    whole space under the seat turned unsure: 9.4% of the pixels of pmo_ground chair 10000,
+    against 1.8% under the hull's lowest part alone). Feet on the ground
+    (within two levels of it) and those higher than ``contact_max`` of the rest of the hull's
+    height (a stand the masks rightly left out) are not returned."""
+    below = np.zeros(occ.shape[1:], np.uint8)  # the footprint of every level so far
+    one, reach = np.ones((3, 3), np.uint8), np.ones((5, 5), np.uint8)
+    feet: list[list] = []  # [start level, last level of its slab, cells]
+    for k in range(len(occ)):
+        lvl = occ[k].astype(np.uint8)
+        if not lvl.any():
+            continue
+        n, lab = cv2.connectedComponents(cv2.dilate(lvl, one), connectivity=8)
+        under = cv2.dilate(below, one) > 0
+        for c in range(1, n):
+            part = (lab == c) & (lvl > 0)
+            for f in feet:
+                if k > f[1] or not (part & (cv2.dilate(f[2].astype(np.uint8), one) > 0)).any():
+                    continue
+                if part.sum() > 4 * f[2].sum():  # the leg reached the seat: the foot ends below
+                    f[1] = k - 1
+                else:  # a leg slants by two cells a level at most (63 degrees)
+                    f[2] |= part & (cv2.dilate(f[2].astype(np.uint8), reach) > 0)
+            if part.sum() >= 4 and not (part & under).any():
+                slab = int(cfg.contact_slab * (top / step - k))
+                feet.append([k, k + slab, part.copy()])
+        below |= lvl
+    return [(k * step, cells) for k, _, cells in feet
+            if k >= 2 and k * step <= cfg.contact_max * (top - k * step)]
+
+
 def contact_gap(masks: np.ndarray, K, R, t, centre: np.ndarray, radius: float, plane,
                 cfg: SegmentConfig) -> np.ndarray:
     """Pixels [N, H, W] bool that a mask calls background where the object may stand: rays
-    through the gap between the vote hull's lowest part and the ground below it.
+    through the gap between a foot of the vote hull and the ground below it.
 
     The object rests on the ground, yet near the contact its foot and the ground lie at one
     depth, so the stereo cannot tell them apart, and a dark leg in its own shadow is the
     gravel's colour too: the masks of most views then lose the lower legs together, and no
     vote across views brings them back (pmo_ground chair 10000: the hull ended 20% above
     the ground). Those pixels are neither object nor background: the fit leaves them to the
-    prior instead of carving the legs away. The gap is the hull's lowest ``contact_slab`` of
-    its height, projected onto the ground (``contact_grow`` cells wider) and extruded from
-    the ground to it; none when there is no ground plane, the hull reaches it, or the gap is
-    more than ``contact_max`` of the hull's height (a stand the masks rightly left out).
+    prior instead of carving the legs away. Each foot of the hull (``_feet``: where a part
+    begins over nothing below it) is projected onto the ground (``contact_grow`` cells wider)
+    and extruded from the ground to it, and so is the hull's lowest part as a whole (its
+    lowest ``contact_slab``, down to the ground). Every leg is its own foot: the legs are lost at
+    different heights (pmo_ground chair 10001: the lowest at 9% of the hull's height, others
+    at a quarter), and a gap taken under the hull's lowest part alone covered one leg's end.
+    None without a ground plane or where the hull reaches the ground somewhere: the parts of a
+    vote hull under a table top or a car are partly phantoms (where the cones of the views
+    that see past different legs cross), and each became a foot, its column background seen
+    from every side (handheld table 10001: 0.7% of the pixels unsure, 0.5% of them object).
     (pmo_ground chair 10000 with COLMAP's poses: a gap of 16% of the hull's height.)"""
     N, H, W = masks.shape
     none = np.zeros(masks.shape, bool)
@@ -394,21 +439,34 @@ def contact_gap(masks: np.ndarray, K, R, t, centre: np.ndarray, radius: float, p
     if not len(X):
         return none
     n, d = plane
-    h = X @ n - d  # heights above the ground
-    bottom, top = float(h.min()), float(h.max())
-    if bottom < 2 * step or bottom > cfg.contact_max * (top - bottom):  # on the ground, or on a stand
-        return none
-    slab = X[h < bottom + cfg.contact_slab * (top - bottom)]
     e1 = np.cross(n, [1.0, 0, 0] if abs(n[0]) < 0.9 else [0, 1.0, 0])
     e1 /= np.linalg.norm(e1)
     e2 = np.cross(n, e1)
-    cells = np.unique(np.round(np.stack([slab @ e1, slab @ e2], 1) / step).astype(int), axis=0)
-    g = cfg.contact_grow
-    grow = np.stack(np.meshgrid(np.arange(-g, g + 1), np.arange(-g, g + 1), indexing="ij"), -1).reshape(-1, 2)
-    cells = np.unique((cells[:, None] + grow[None]).reshape(-1, 2), axis=0)
-    levels = np.arange(0.0, bottom + step, step)
-    ground = (cells[:, :1] * e1 + cells[:, 1:] * e2) * step + d * n  # [C, 3] on the plane
-    gap = (ground[:, None] + levels[None, :, None] * n).reshape(-1, 3)
+    h = X @ n - d  # heights above the ground
+    ij = np.round(np.stack([X @ e1, X @ e2], 1) / step).astype(int)
+    lo = ij.min(0) - cfg.contact_grow - 1
+    ij -= lo
+    k = np.maximum(np.floor(h / step).astype(int), 0)
+    occ = np.zeros((k.max() + 1, *(ij.max(0) + cfg.contact_grow + 2)), bool)
+    occ[k, ij[:, 0], ij[:, 1]] = True
+    g = 2 * cfg.contact_grow + 1
+    top, kb = float(h.max()), int(k.min())
+    if kb < 2:  # the hull stands on the ground: the parts that start higher are phantoms, if any
+        return none
+    feet = _feet(occ, step, top, cfg)
+    # And the hull's lowest part as a whole (legs lost at one height; its slab spans them all).
+    if kb * step <= cfg.contact_max * (top - kb * step):
+        feet.append((kb * step, occ[kb:kb + int(cfg.contact_slab * (top / step - kb)) + 1].any(0)))
+    gap = []
+    for height, cells in feet:
+        cells = cv2.dilate(cells.astype(np.uint8), np.ones((g, g), np.uint8)) > 0
+        a, b = np.nonzero(cells)
+        ground = ((a + lo[0])[:, None] * e1 + (b + lo[1])[:, None] * e2) * step + d * n  # [C, 3] on the plane
+        levels = np.arange(0.0, height + step, step)
+        gap.append((ground[:, None] + levels[None, :, None] * n).reshape(-1, 3))
+    if not gap:
+        return none
+    gap = np.concatenate(gap)
     return np.stack([hull_footprint(gap, K[i], R[i], t[i], (H, W), step) for i in range(N)]) & ~masks
 
 

@@ -125,6 +125,37 @@ def test_contact_gap_is_the_column_between_the_hull_and_the_ground():
     assert not segment.contact_gap(truth, K, R, t, np.zeros(3), 1.0, None, cfg).any()
 
 
+def test_contact_gap_gives_each_lost_leg_its_own_column():
+    """A ball on two legs whose masks lost the legs' lower parts at different heights (one
+    0.4 above the ground, the other 0.2): each leg's lost part, seen between the ground and
+    where its mask ends, is unsure, and nothing away from the legs is. (A gap under the
+    hull's lowest part alone covered the second leg's end and missed the first.)"""
+    n, size = 16, (120, 120)
+    ang = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    target = np.array([0.0, 0.3, 0.0])  # world y down; the ground at y = 0.9
+    eyes = target + np.c_[3.0 * np.sin(ang), np.full(n, -1.0), 3.0 * np.cos(ang)]
+    cams = dc.Camera.look_at(eyes, target, [0.0, -1.0, 0.0], [130.0, 130.0, 60.0, 60.0], size,
+                             dtype=torch.float64)
+    K, R, t = cams.K.numpy(), cams.R.numpy(), cams.t.numpy()
+    g = np.mgrid[-0.5:0.5:0.01, -0.5:0.95:0.01, -0.5:0.5:0.01].reshape(3, -1).T
+    ball = np.linalg.norm(g - [0, -0.1, 0], axis=1) < 0.35
+    legs = [(x, end) for x, end in ((-0.2, 0.5), (0.2, 0.7))]  # (x, the lowest y its mask keeps)
+    on = lambda x: np.hypot(g[:, 0] - x, g[:, 2]) < 0.05  # noqa: E731
+    whole = ball | (on(-0.2) | on(0.2)) & (g[:, 1] > 0.1) & (g[:, 1] < 0.9)
+    kept = ball | np.any([on(x) & (g[:, 1] > 0.1) & (g[:, 1] < end) for x, end in legs], 0)
+    masks = np.stack([segment.hull_footprint(g[kept], K[i], R[i], t[i], size, 0.01) for i in range(n)])
+    truth = np.stack([segment.hull_footprint(g[whole], K[i], R[i], t[i], size, 0.01) for i in range(n)])
+    cfg = segment.SegmentConfig()
+    gap = segment.contact_gap(masks, K, R, t, target, 1.0, (np.array([0.0, -1.0, 0.0]), -0.9), cfg)
+    assert not (gap & masks).any()
+    for x, end in legs:
+        near = _ray_distances(K, R, t, size, np.array([x, 0, 0]), end + 0.03, 0.87) < 0.03
+        lost = near & truth & ~masks
+        assert lost.sum() > 100 and gap[lost].mean() > 0.95, (x, gap[lost].mean())
+    away = np.minimum(*[_ray_distances(K, R, t, size, np.array([x, 0, 0]), 0.2, 0.95) for x, _ in legs]) > 0.2
+    assert not gap[away].any()
+
+
 def test_ground_plane_from_points():
     rng = np.random.default_rng(0)
     up = np.array([0.0, -1.0, 0.0])  # OpenCV world: y down
