@@ -410,7 +410,7 @@ def _feet(occ: np.ndarray, step: float, top: float, cfg: SegmentConfig) -> list[
 
 
 def contact_gap(masks: np.ndarray, K, R, t, centre: np.ndarray, radius: float, plane,
-                cfg: SegmentConfig) -> np.ndarray:
+                cfg: SegmentConfig, hull: tuple | None = None) -> np.ndarray:
     """Pixels [N, H, W] bool that a mask calls background where the object may stand: rays
     through the gap between a foot of the vote hull and the ground below it.
 
@@ -429,12 +429,13 @@ def contact_gap(masks: np.ndarray, K, R, t, centre: np.ndarray, radius: float, p
     vote hull under a table top or a car are partly phantoms (where the cones of the views
     that see past different legs cross), and each became a foot, its column background seen
     from every side (handheld table 10001: 0.7% of the pixels unsure, 0.5% of them object).
-    (pmo_ground chair 10000 with COLMAP's poses: a gap of 16% of the hull's height.)"""
+    (pmo_ground chair 10000 with COLMAP's poses: a gap of 16% of the hull's height.)
+    ``hull``: ``vote_hull`` of these masks, where the caller has it."""
     N, H, W = masks.shape
     none = np.zeros(masks.shape, bool)
     if plane is None:
         return none
-    X, share, step = vote_hull(masks, K, R, t, centre, radius, plane, cfg.hull_keep)
+    X, share, step = hull or vote_hull(masks, K, R, t, centre, radius, plane, cfg.hull_keep)
     X = X[share >= cfg.hull_keep]
     if not len(X):
         return none
@@ -468,6 +469,22 @@ def contact_gap(masks: np.ndarray, K, R, t, centre: np.ndarray, radius: float, p
         return none
     gap = np.concatenate(gap)
     return np.stack([hull_footprint(gap, K[i], R[i], t[i], (H, W), step) for i in range(N)]) & ~masks
+
+
+def hull_agreement(masks: np.ndarray, K, R, t, X: np.ndarray, step: float) -> float:
+    """The mean over views of the IoU between a view's mask [N, H, W] and the footprint of the
+    hull voxels X [M, 3] (of size ``step``) in it: how much of the shape the silhouettes pin
+    down. Near 1 only when the hull the masks span is close to each of them, which holds for a
+    closed, convex-ish object (a car: 0.77 to 0.81 with the loose vote hull); thin parts,
+    holes and concavities leave a hull that is larger than what any view holds (chairs and
+    tables: 0.62 to 0.68)."""
+    if not len(X):
+        return 0.0
+    iou = []
+    for i, m in enumerate(masks):
+        f = hull_footprint(X, K[i], R[i], t[i], m.shape, step)
+        iou.append((f & m).sum() / max((f | m).sum(), 1))
+    return float(np.mean(iou))
 
 
 def estimate_masks(frames: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray, points: np.ndarray | None,
@@ -514,9 +531,14 @@ def estimate_masks(frames: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarr
     masks, hard = np.stack(masks), np.array(hard)
     for _ in range(cfg.hull_passes):
         masks = refine_masks(frames, masks, hard, K, R, t, centre, radius, plane, cfg)
-    unsure = contact_gap(masks, K, R, t, centre, radius, plane, cfg) if cfg.contact_slab > 0 else np.zeros_like(masks)
+    hull = vote_hull(masks, K, R, t, centre, radius, plane, cfg.hull_keep)
+    unsure = contact_gap(masks, K, R, t, centre, radius, plane, cfg, hull) if cfg.contact_slab > 0 \
+        else np.zeros_like(masks)
+    X, share, step = hull
+    agreement = hull_agreement(masks, K, R, t, X[share >= cfg.hull_keep], step)
     info = {"centre": centre.tolist(), "radius": radius, "camera_distance": dist,
             "ground_plane": None if plane is None else {"normal": plane[0].tolist(), "offset": plane[1]},
             "object_fraction": float(masks.mean()), "unsure_fraction": float(unsure.mean()),
+            "hull_agreement": agreement,
             "points_from": "stereo" if stereo else "sfm"}
     return masks, unsure, info

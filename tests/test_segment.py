@@ -89,6 +89,24 @@ def test_refine_masks_restores_a_lost_part_and_drops_a_stray_one():
     assert (segment.refine_masks(frames, masks, no_labels, K, R, t, np.zeros(3), 1.0, None, cfg) == out).all()
 
 
+def test_hull_agreement_falls_as_the_views_disagree():
+    """A ball's exact masks agree with their vote hull; masks that lost the lower half in
+    every third view, then in every second one, agree less and less (the hull keeps what most
+    views hold, and the views that lost it no longer match its footprint)."""
+    K, R, t, truth = _orbit_of_a_ball()
+
+    def agreement(masks):
+        X, share, step = segment.vote_hull(masks, K, R, t, np.zeros(3), 1.0, None, 0.6)
+        return segment.hull_agreement(masks, K, R, t, X[share >= 0.6], step)
+
+    third, half = truth.copy(), truth.copy()
+    third[::3, 45:] = False
+    half[::2, 45:] = False
+    a, b, c = agreement(truth), agreement(third), agreement(half)
+    assert 0.6 < a <= 1 and a - b > 0.03 and b - c > 0.03, (a, b, c)
+    assert segment.hull_agreement(truth, K, R, t, np.zeros((0, 3)), 0.01) == 0.0
+
+
 def _ray_distances(K, R, t, size, axis_point, lo, hi, n=400):
     """For every pixel [N, H, W]: the least distance from the vertical line x = axis_point
     (world y down) of the ray's points with y in [lo, hi] (inf where the ray has none)."""
@@ -211,6 +229,7 @@ def test_estimated_masks_match_the_true_ones(chair, tmp_path):
     unsure = read_unsure(wd)  # the gap to the ground: background by the masks, not object
     assert unsure.shape == masks.shape and not (unsure & masks).any()
     assert res.summary["unsure_fraction"] == round(float(unsure.mean()), 4)
+    assert 0.3 < res.summary["hull_agreement"] <= 1  # what optimize's warp weight reads
     # A rerun keeps them; given masks, when they appear, replace them (and no pixel is unsure).
     assert not observe.run(cfg, wd).ran
     shutil.copytree(chair / "masks", src / "masks")

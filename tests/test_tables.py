@@ -70,6 +70,12 @@ def test_the_warp_by_default_only_beside_masks_of_colour_frames_without_depth():
     assert photo_weight(auto, colour=True, masks="given", depth=False, views=40) == AUTO_PHOTO["given"] > 0
     # Estimated masks lean on the colours more than given ones.
     assert photo_weight(auto, colour=True, masks="estimated", depth=False, views=40) > AUTO_PHOTO["given"]
+    # Unless they agree with their hull as well as a car's do: then they count as given.
+    from pipeline.stages.optimize import AGREEING_HULL
+    for a, w in ((None, AUTO_PHOTO["estimated"]), (AGREEING_HULL - 0.01, AUTO_PHOTO["estimated"]),
+                 (AGREEING_HULL, AUTO_PHOTO["given"])):
+        assert photo_weight(auto, colour=True, masks="estimated", depth=False, views=40, agreement=a) == w
+    assert photo_weight(auto, colour=True, masks="given", depth=False, views=40, agreement=0.0) == AUTO_PHOTO["given"]
     for off in ({"colour": False}, {"masks": None}, {"depth": True}, {"views": 1}):
         for source in ("given", "estimated"):
             assert photo_weight(auto, **{"colour": True, "masks": source, "depth": False, "views": 40, **off}) == 0

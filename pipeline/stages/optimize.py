@@ -48,7 +48,7 @@ from ..formats import (CAMERAS, REFINED_CAMERAS, Fit, Similarity, read_cameras, 
                        read_unsure, write_cameras, write_fit_log, write_result)
 from ..priors.load import load_prior
 from . import deepsdf, lin
-from .contract import StageResult, cached, input_text, settings_hash
+from .contract import StageResult, cached, done_summary, input_text, settings_hash
 from .observe import observations
 from .views import backdrop, masks_at, overlay, spread
 
@@ -92,16 +92,25 @@ CKPT_LAYOUT = 5  # bumped when the checkpoint's content changes (5: the start co
 # estimated ones are wrong in places (a chair's lower legs lost to the ground), where the
 # colours are the better witness.
 AUTO_PHOTO = {"given": 0.03, "estimated": 0.1}
+# Estimated masks whose views agree with the hull they span (segment.hull_agreement) pin the
+# shape down as given ones do: the warp gets the given masks' weight (docs/reconstruction.md,
+# "The warp's weight by the masks' hull agreement"; the cars of the mask experiment, 0.77 to
+# 0.81, against 0.62 to 0.68 for chairs and tables).
+AGREEING_HULL = 0.72
 
 
-def photo_weight(cfg, colour: bool, masks: str | None, depth: bool, views: int) -> float:
+def photo_weight(cfg, colour: bool, masks: str | None, depth: bool, views: int,
+                 agreement: float | None = None) -> float:
     """The photometric warp's weight: ``optim.w_photo`` where set, else ``AUTO_PHOTO[masks]``
     for colour frames fitted to masks (``masks``: "given", "estimated" or None) without depth
-    (two views or more: the warp needs a partner), else 0. Beside the masks the warp keeps
-    surface they cannot see (a backrest between its slats); with depth the depth does that,
-    and metric depth beats colour."""
+    (two views or more: the warp needs a partner), else 0; estimated masks whose
+    ``agreement`` with their hull is at least ``AGREEING_HULL`` count as given. Beside the
+    masks the warp keeps surface they cannot see (a backrest between its slats); with depth
+    the depth does that, and metric depth beats colour."""
     if cfg.optim.w_photo is not None:
         return float(cfg.optim.w_photo)
+    if masks == "estimated" and agreement is not None and agreement >= AGREEING_HULL:
+        masks = "given"
     return AUTO_PHOTO[masks] if colour and masks and not depth and views >= 2 else 0.0
 
 
@@ -138,7 +147,8 @@ class Problem:
         colour = read_frame_index(workdir).colour
         # observe writes unsure.npy beside estimated masks only.
         source = None if self.masks is None else "estimated" if unsure is not None else "given"
-        self.w_photo = photo_weight(cfg, colour, source, self.use_depth, len(self.names))
+        agreement = (done_summary(workdir, "observe") or {}).get("hull_agreement")
+        self.w_photo = photo_weight(cfg, colour, source, self.use_depth, len(self.names), agreement)
         self.use_photo = self.w_photo > 0
         if self.use_photo:
             if not colour:  # only a weight given can ask for it here
