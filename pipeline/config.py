@@ -111,9 +111,9 @@ class OptimConfig:
     w_miss: float = 1.0  # weight of missed mask pixels against false hits in the silhouette loss
     w_depth: float = 1.0
     # DIST's photometric warp to the nearest view (colour L1); 0: off. None: AUTO_PHOTO (0.03
-    # beside given masks, 0.1 beside estimated ones) where the frames are colour, the fit sees
-    # masks and no depth, and there are two views or more (pipeline/stages/optimize.py,
-    # photo_weight), else off.
+    # beside given masks, 0.1 beside estimated ones, 0.03 again where those agree with their
+    # hull, AGREEING_HULL) where the frames are colour, the fit sees masks and no depth, and
+    # there are two views or more (pipeline/stages/optimize.py, photo_weight), else off.
     w_photo: float | None = None
     w_code: float = 0.01
     refine_cameras: bool = False  # per-camera pose updates (COLMAP's noise); optim/cameras.json

@@ -6,6 +6,7 @@
 # 10000, pmo) and the chair lost parts (Chamfer x1000 2.217); at 0.1 the warp kept a backrest
 # between its slats but removed the lower legs of three of the quality table's ten chairs over
 # gravel (median 0.553 -> 0.842); at 0.03 it keeps both (docs/reconstruction.md, "The warp by
-# default"). The default gives 0.1 beside estimated masks; this mode 0.03 beside either.
+# default"). The default gives 0.1 beside estimated masks (0.03 where they agree with their
+# hull: segment.hull_agreement); this mode 0.03 beside either.
 observe: {masks: auto}
 optim: {w_sil: 1.0, w_depth: 0.0, w_photo: 0.03}
