@@ -55,7 +55,7 @@ def test_a_masks_variant_starts_from_the_observe_stage_and_resumes(tmp_path, mon
 
     base = tmp_path / "runs" / "s"
     for f in ("ingest.done.json", "observe.done.json", "observe/masks.npy", "optimize.done.json", "optim/ckpt.pt",
-              "init.json", "iou.json"):
+              "init.json", "iou.json", "report.json", "mesh.ply"):
         (base / f).parent.mkdir(parents=True, exist_ok=True)
         (base / f).write_text("{}")
     calls = []
@@ -64,6 +64,7 @@ def test_a_masks_variant_starts_from_the_observe_stage_and_resumes(tmp_path, mon
         calls.append((run.name, which, tuple(overrides)))
         assert (run / "observe" / "masks.npy").exists() and (run / "ingest.done.json").exists()
         assert not (run / "optim").exists() and not (run / "optimize.done.json").exists()
+        assert not (run / "report.json").exists() and not (run / "mesh.ply").exists()  # not the default's
         return {"chamfer_x1000": 2.0 if which == "estimate" else 1.0}
 
     monkeypatch.setattr(masks, "_fit", fit)

@@ -91,8 +91,10 @@ def _fit(scene: Path, run: Path, category: str, masks: str, log: Path, overrides
             "chamfer_comp": rep["chamfer_comp_x1000"], "fit_iou": rep["stages"]["optimize"].get("mean_iou")}
 
 
-# What a variant's run folder keeps of the scene's first run: the stages up to observe.
-_LATER = {"init.json", "optim", "align.done.json", "optimize.done.json", "export.done.json", "evaluate.done.json"}
+# What a variant's run folder keeps of the scene's first run: the stages up to observe (not
+# the first run's mesh and report either, which sat there as the variant's until its fit ended).
+_LATER = {"init.json", "optim", "align.done.json", "optimize.done.json", "export.done.json", "evaluate.done.json",
+          "mesh.ply", "mesh_canonical.ply", "overlays", "report", "report.json", "report.md"}
 
 
 def _seed_run(src: Path, dst: Path) -> None:
