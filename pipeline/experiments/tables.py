@@ -440,13 +440,18 @@ def video_figure(rows: list[dict], path: Path, per_category: int = 1) -> None:
 
     cols = [("truth", None), ("lin", "lin"), ("lin_mask", "lin_mask"), ("dist_photo", "dist_photo"),
             ("dist_mask", "dist_mask"), ("dist_mask_photo", "dist_mask_photo")]
+    def fitted(runs, m):  # a recorded row's mesh is gone once its work dir is
+        return m in runs and (Path(runs[m]["run"]) / "mesh_canonical.ply").exists()
+
     picks = []
     for cat in dict.fromkeys(r["category"] for r in rows):
-        for shape in list(dict.fromkeys(r["shape"] for r in rows if r["category"] == cat))[:per_category]:
+        shown = 0
+        for shape in dict.fromkeys(r["shape"] for r in rows if r["category"] == cat):
             runs = {r["method"]: r for r in rows if r["shape"] == shape and r["category"] == cat and r["cameras"] == "true"}
-            if any(m in runs for _, m in cols[1:]):
+            if shown < per_category and any(fitted(runs, m) for _, m in cols[1:]):
                 picks.append((cat, shape, runs))
-    if not picks:
+                shown += 1
+    if not picks:  # no meshes at hand: the figure on disk stays, rather than a blank one
         return
     fig, axes = plt.subplots(len(picks), len(cols), figsize=(1.9 * len(cols), 1.9 * len(picks)), squeeze=False)
     for row, (cat, shape, runs) in zip(axes, picks):
