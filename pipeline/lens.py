@@ -95,6 +95,23 @@ def undistort_maps(K, d: np.ndarray, size: tuple[int, int]) -> tuple[np.ndarray,
     return cv2.initUndistortRectifyMap(Kc, np.asarray(d, np.float64), None, Kc, tuple(size), cv2.CV_32FC1)
 
 
+def undistorter(K, d: np.ndarray, size: tuple[int, int]):
+    """``fix(img, kind)``: ``undistort`` for an image [H, W, ...] of any size, with K [4]
+    (given at ``size`` (W, H)) scaled to the image's own; the maps are built once a size.
+    Undistort at the largest size at hand, then downsize: a mask resampled at the fit's
+    size loses about a fifth of a pixel along its outline, and thin parts with it
+    (docs/reconstruction.md, "Lens distortion")."""
+    maps: dict = {}
+
+    def fix(img: np.ndarray, kind: str) -> np.ndarray:
+        h, w = img.shape[:2]
+        if (w, h) not in maps:
+            s = np.array([w / size[0], h / size[1], w / size[0], h / size[1]])
+            maps[(w, h)] = undistort_maps(np.asarray(K, np.float64) * s, d, (w, h))
+        return undistort(img, maps[(w, h)], kind)
+    return fix
+
+
 def undistort(img: np.ndarray, maps, kind: str) -> np.ndarray:
     """One image [H, W, ...] through ``undistort_maps``: ``kind`` image (bilinear), mask
     (bool; bilinear then > 0.5) or depth (nearest: depths of different surfaces must not

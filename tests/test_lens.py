@@ -134,6 +134,36 @@ def test_stated_distortion_is_undistorted_once(scenes, tmp_path):
     assert np.abs(und - ref).mean() < 0.4 * np.abs(src - ref).mean()
 
 
+def test_undistorted_at_the_source_size_then_downsized(scenes, tmp_path):
+    """Frames and masks downsized by ingest (160x120 -> 80x60) are undistorted at the size
+    they come in and then downsized, as the pinhole scene's are: closer to the pinhole
+    scene's than undistorting the downsized ones (the route before session 25, naive here),
+    whose resampling at the small size shaves the outline and blurs the frames."""
+    distorted, pinhole = scenes
+    small = ["ingest.max_side=80"]
+    m1, _ = _front(distorted, tmp_path / "lens", *small)
+    m0, _ = _front(pinhole, tmp_path / "pinhole", *small)
+    cams = read_cameras(tmp_path / "lens" / "cameras.json")
+    assert (cams.width, cams.height) == (80, 60)
+    maps = lens.undistort_maps(cams.K, cams.distortion, (80, 60))
+    import cv2
+
+    naive_iou, new_iou = [], []
+    for name, a, b in zip(cams.names, m1, m0):
+        src = cv2.resize(read_mask(distorted / "masks" / f"{name}.png").astype(np.uint8), (80, 60),
+                         interpolation=cv2.INTER_NEAREST)
+        naive_iou.append(iou(lens.undistort(src, maps, "mask"), b))
+        new_iou.append(iou(a, b))
+    # The pixels that disagree with the pinhole masks: 0.8% naively, 0.5% now.
+    assert 1 - np.mean(new_iou) < 0.7 * (1 - np.mean(naive_iou)) and min(new_iou) > 0.99
+    name = cams.names[1]
+    und = read_image(tmp_path / "lens" / "frames_undistorted" / f"{name}.png").astype(float)
+    ref = read_image(tmp_path / "pinhole" / "frames" / f"{name}.png").astype(float)
+    naive = lens.undistort(read_image(tmp_path / "lens" / "frames" / f"{name}.png"), maps, "image").astype(float)
+    assert und.shape == ref.shape == (60, 80, 3)
+    assert np.abs(und - ref).mean() < 0.8 * np.abs(naive - ref).mean()
+
+
 def test_nerfstudio_and_cameras_json_distortion(scenes, tmp_path):
     distorted, _ = scenes
     ns = tmp_path / "ns"

@@ -240,6 +240,39 @@ def test_start_candidates_take_one_code_per_cluster():
     assert start_candidates(codes[:3], 5, seed=0) == [0, 1, 2]
 
 
+def test_heading_candidates_are_the_ties_apart_from_each_other():
+    from pipeline.stages.optimize import HEADING_APART, HEADING_CANDIDATES, HEADING_TIE, heading_candidates
+
+    def h(deg, iou):
+        return {"heading_deg": deg, "iou": iou}
+    hyps = [h(0.0, 0.50), h(306.56, 0.6239), h(303.75, 0.6235), h(309.38, 0.6194),  # shoulders of the best
+            h(315.0, 0.6199), h(337.5, 0.6161), h(326.25, 0.6134), h(90.0, 0.40)]
+    got = [c["heading_deg"] for c in heading_candidates({"hypotheses": hyps})]
+    assert got == [306.56, 315.0, 337.5]  # best first; 303.75 and 309.38 lie within HEADING_APART of it
+    assert HEADING_CANDIDATES == 3 and HEADING_APART > 5.625 and HEADING_TIE < 0.6239 - 0.6134
+    wrap = heading_candidates({"hypotheses": [h(357.19, 0.70), h(2.81, 0.699), h(180.0, 0.695)]})
+    assert [c["heading_deg"] for c in wrap] == [357.19, 180.0]  # 2.81 is 5.6 degrees from 357.19
+    assert len(heading_candidates({"hypotheses": [h(0.0, 0.7), h(90.0, 0.7 - 2 * HEADING_TIE)]})) == 1
+    assert heading_candidates({}) == []  # align.source=given: no hypotheses
+
+
+def test_tied_headings_are_fitted_and_the_lowest_loss_kept(scene, tmp_path):
+    """Where align's hypotheses tie, optimize fits each a few steps from the same rays and
+    starts from the one whose loss is lowest (result.json's ``headings``)."""
+    from pipeline.stages.optimize import heading_candidates
+    src, prior = scene
+    work = tmp_path / "work"
+    r = _cli(src, f"prior_dir={prior}", f"workdir={work}", *FAST, "align.headings=8", "optim.iters=2")
+    assert r.returncode == 0, r.stderr[-2000:]
+    init = json.loads((work / "init.json").read_text())
+    tied = heading_candidates(init)
+    got = json.loads((work / "optim" / "result.json").read_text())["headings"]
+    assert len(tied) >= 2, [(x["heading_deg"], x["iou"]) for x in init["hypotheses"]]  # a sphere prior: all tie
+    assert got["headings_deg"] == [x["heading_deg"] for x in tied]
+    assert len(got["loss"]) == len(tied) and got["chosen"] == int(np.argmin(got["loss"]))
+    assert len(set(np.round(got["loss"], 9))) == len(tied)  # each candidate was really fitted
+
+
 def test_code_warmup_ramps_only_the_code_rate():
     from omegaconf import OmegaConf
     from dist_core.camera import Sim3

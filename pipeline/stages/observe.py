@@ -44,17 +44,20 @@ def _match(files: dict[str, Path], frames: list[dict], folder: Path) -> list[Pat
     return out
 
 
-def _resized(a: np.ndarray, path: Path, what: str, size_src, size) -> np.ndarray:
-    """``a`` [H, W] at the frames' source or ingested size -> the ingested size (nearest)."""
+def _resized(a: np.ndarray, path: Path, what: str, size_src, size, fix=None) -> np.ndarray:
+    """``a`` [H, W] at the frames' source or ingested size -> the ingested size (nearest),
+    undistorted first by ``fix(a, what)`` (``lens.undistorter``) at the size it comes in."""
     if (a.shape[1], a.shape[0]) not in (tuple(size_src), tuple(size)):
         raise InputError(path, f"{what} is {a.shape[1]}x{a.shape[0]}, frames are {size_src[0]}x{size_src[1]}")
+    if fix is not None:
+        a = fix(a, what)
     return cv2.resize(a, tuple(size), interpolation=cv2.INTER_NEAREST)
 
 
-def _mask(path: Path, size_src, size) -> np.ndarray:
+def _mask(path: Path, size_src, size, fix=None) -> np.ndarray:
     """The mask of one frame at the ingested size; one all object or all background says
     nothing about the shape (a mask saved inverted or blank) and is refused."""
-    m = _resized(read_mask(path).astype(np.uint8), path, "mask", size_src, size) > 0
+    m = _resized(read_mask(path).astype(np.uint8), path, "mask", size_src, size, fix).astype(np.uint8) > 0
     if m.all() or not m.any():
         raise InputError(path, f"mask is {'all object' if m.all() else 'empty'} (nonzero = object, 0 = background)")
     return m
@@ -125,18 +128,18 @@ def _observe(cfg, frames: list[dict], mfiles, dfiles, size_src, size, workdir: P
         raise InputError(src, "no masks/ and no depth/: nothing to fit the shape to (observation=photometric "
                               "fits the colours alone)")
     summary = {"masks": bool(mfiles) or source == "estimate", "depth": bool(dfiles)}
-    maps = None if cams.distortion is None else lens.undistort_maps(cams.K, cams.distortion, size)
-    fix = (lambda a, kind: a) if maps is None else (lambda a, kind: lens.undistort(a, maps, kind))  # noqa: E731
+    # Undistorted at the size they come in (the source's, mostly), then downsized.
+    fix = None if cams.distortion is None else lens.undistorter(cams.K, cams.distortion, size)
     masks = depth = unsure = None
     if mfiles:
-        masks = np.stack([fix(_mask(p, size_src, size), "mask") for p in _match(mfiles, frames, src / "masks")])
+        masks = np.stack([_mask(p, size_src, size, fix) for p in _match(mfiles, frames, src / "masks")])
     elif source == "estimate":  # the frames are undistorted already
         masks, unsure, more = _estimate(cfg, workdir, cams, progress)
         summary.update(more)
     if masks is not None:
         summary["mask_fraction"] = round(float(masks.mean()), 4)
     if dfiles:
-        depth = np.stack([fix(_resized(read_depth(p), p, "depth", size_src, size), "depth")
+        depth = np.stack([_resized(read_depth(p), p, "depth", size_src, size, fix)
                           for p in _match(dfiles, frames, src / "depth")])
         depth = sparsify(depth, cfg.observe.depth_keep, cfg.seed)
         summary["depth_pixels"] = int((depth > 0).sum())

@@ -15,7 +15,9 @@ depth (every one when fewer: 20 points of a 320x240 frame would otherwise reach 
 1,024 uniform rays 0.27 times on average), or, with ``rays_per_view: 0``, whole images resized to
 ``image_side``. With ``refine_cameras`` each camera also gets a pose update (rotation,
 translation in its own frame; ``lr_cam``, kept small by ``w_cam``), and the refined cameras
-go to ``optim/cameras.json``. The start code is the aligned mean code or, with
+go to ``optim/cameras.json``. The start similarity is align's best heading or, where
+others tie with it and the fit sees masks, whichever of them fits best in ``HEADING_STEPS``
+steps (``heading_candidates``). The start code is the aligned mean code or, with
 ``start_candidates``, the best by silhouette IoU of it and that many of the prior's training
 codes. Restarts: the start code and ``restarts`` random codes each run ``restart_iters``
 steps; the lowest loss continues.
@@ -431,6 +433,62 @@ def _start_code(cfg, prob: Problem, init: Fit) -> tuple[torch.Tensor, dict | Non
     return cands[best].clone(), {"training_rows": [None] + rows, "val_iou": ious, "chosen": best}
 
 
+# Align scores its headings with the prior's mean shape in 8 small views; where the object
+# is seen from one arc those can tie while the fit from the wrong one ends far worse
+# (handheld chair 10001: 306.6 and 317.8 degrees at IoU 0.6239 / 0.6236; Chamfer x1000 from
+# them 1.08-2.10 against 0.31-0.38; docs/reconstruction.md, "Tied headings"). The hypotheses
+# within HEADING_TIE of the best, HEADING_APART from each other, are each fitted for
+# HEADING_STEPS steps on the same rays, and the lowest loss over the last half of them wins:
+# the fit's own loss tells them apart by then (0.0048 against 0.0030 after 10 steps there).
+HEADING_TIE = 0.01  # of align's IoU (8 views at 64 px: 2.5x its 0.004 from the meshing alone)
+HEADING_APART = 8.0  # degrees: nearer ones (the refinement's 2.8 and 5.6) are shoulders of one peak
+HEADING_CANDIDATES = 3
+HEADING_STEPS = 10
+
+
+def heading_candidates(doc: dict) -> list[dict]:
+    """Align's heading hypotheses (``init.json``'s ``hypotheses``: ``heading_deg``, ``iou``,
+    ``R``, ``t``, ``scale``) that tie with its best, best first; [best] or [] when none do."""
+    hyps = sorted(doc.get("hypotheses") or [], key=lambda h: -h["iou"])
+    picked = hyps[:1]
+    for h in hyps[1:]:
+        if len(picked) == HEADING_CANDIDATES or h["iou"] < hyps[0]["iou"] - HEADING_TIE:
+            break
+        apart = [abs(h["heading_deg"] - p["heading_deg"]) % 360 for p in picked]
+        if min(min(a, 360 - a) for a in apart) >= HEADING_APART:
+            picked.append(h)
+    return picked
+
+
+def _choose_heading(cfg, prob: Problem, init: Fit) -> tuple[Fit, dict | None]:
+    """``init`` with the similarity of whichever tied heading fits best in a few steps (the
+    mean code, each from the same seeded rays); ``init`` itself, and None, when none tie or
+    the fit sees no masks: the warp's loss alone barely tells headings apart (the video
+    table's car 10001: 0.0503 against 0.0478 for the car turned round, which it preferred)."""
+    cands = heading_candidates(init.doc)
+    if len(cands) < 2 or cfg.optim.freeze_sim or prob.masks is None:
+        return init, None
+    sims = [init.sim] + [Similarity(float(h["scale"]), np.array(h["R"]), np.array(h["t"])) for h in cands[1:]]
+    scores = []
+    for start in sims:
+        rng = np.random.default_rng(cfg.seed)  # the same rays for each, apart from the main fit's
+        code, sim = _params(start, init.code.to(prob.dev), cfg)
+        opt = _optimizer(cfg, code, sim)
+        losses = []
+        for it in range(HEADING_STEPS):
+            _set_lr(cfg, opt, it)
+            loss, *_ = prob.loss(code, sim, *prob.sample(rng))
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            losses.append(loss.item())
+        scores.append(float(np.mean(losses[HEADING_STEPS // 2:])))
+    best = int(np.argmin(scores))
+    info = {"headings_deg": [float(h["heading_deg"]) for h in cands], "align_iou": [float(h["iou"]) for h in cands],
+            "loss": scores, "chosen": best}
+    return Fit(init.code, sims[best], init.doc), info
+
+
 def _restarts(cfg, prob: Problem, init: Fit, rng: np.random.Generator, code0: torch.Tensor):
     """The start code plus random codes, a few steps each; the lowest final loss wins."""
     L = prob.prior.spec.code_size
@@ -464,6 +522,9 @@ def _optimize(cfg, workdir: Path, key: str, progress) -> dict:
     ckpt, notes = _load_checkpoint(workdir, key, prob.dev)
     t0 = time.perf_counter()
     if ckpt is None:
+        if progress and len(heading_candidates(init.doc)) > 1:
+            progress(0, cfg.optim.iters, "trying align's tied headings")
+        init, headings = _choose_heading(cfg, prob, init)
         rng = np.random.default_rng(cfg.seed)
         start_code, start = _start_code(cfg, prob, init)
         code0, restart_scores = _restarts(cfg, prob, init, rng, start_code)
@@ -480,7 +541,7 @@ def _optimize(cfg, workdir: Path, key: str, progress) -> dict:
         rng = np.random.default_rng()
         rng.bit_generator.state = ckpt["rng"]
         start_it, rows, elapsed, restart_scores = ckpt["it"], ckpt["rows"], ckpt["elapsed"], ckpt["restart_scores"]
-        start = ckpt["start"]
+        start, headings = ckpt["start"], ckpt.get("headings")
         best = ckpt["best"]
     for it in range(start_it, cfg.optim.iters):
         _set_lr(cfg, opt, it)
@@ -506,7 +567,7 @@ def _optimize(cfg, workdir: Path, key: str, progress) -> dict:
         if (it + 1) % cfg.optim.ckpt_every == 0 or last:
             _save(workdir, {"key": key, "layout": CKPT_LAYOUT, "it": it + 1, "state": _state(code, sim, delta),
                               "best": best, "opt": opt.state_dict(), "rng": rng.bit_generator.state, "rows": rows,
-                              "restart_scores": restart_scores, "start": start,
+                              "restart_scores": restart_scores, "start": start, "headings": headings,
                               "elapsed": elapsed + time.perf_counter() - t0})
     write_fit_log(workdir, rows)
     last_iou = rows[-1].get("val_iou") if rows else None
@@ -527,7 +588,7 @@ def _optimize(cfg, workdir: Path, key: str, progress) -> dict:
             final_iou = None
     result = {"iters": cfg.optim.iters, "final_loss": rows[-1]["loss"] if rows else None,
               "mean_iou_all_views": None if final_iou is None else float(final_iou),
-              "used_depth": prob.use_depth, "restart_losses": restart_scores, "start": start,
+              "used_depth": prob.use_depth, "restart_losses": restart_scores, "start": start, "headings": headings,
               "kept_iter": kept, "last_val_iou": last_iou,
               "kept_val_iou": last_iou if kept == cfg.optim.iters else best["val_iou"]}
     if delta is not None:
@@ -541,7 +602,9 @@ def _optimize(cfg, workdir: Path, key: str, progress) -> dict:
         (workdir / REFINED_CAMERAS).unlink(missing_ok=True)  # from an earlier run with refine_cameras
     write_result(workdir, code, Similarity.of(sim), **result)
     return {"iters": cfg.optim.iters, "final_loss": result["final_loss"], "mean_iou": result["mean_iou_all_views"],
-            "used_depth": prob.use_depth, "photo_weight": prob.w_photo, "warnings": notes}
+            "used_depth": prob.use_depth, "photo_weight": prob.w_photo, "warnings": notes,
+            **({} if headings is None else {"heading_deg": headings["headings_deg"][headings["chosen"]],
+                                            "headings_tried": len(headings["headings_deg"])})}
 
 
 def run(cfg, workdir: Path, progress=None) -> StageResult:

@@ -16,10 +16,10 @@ camera), which are then held fixed. Frames with distortion are undistorted once 
 """
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
-import shutil
-
+import cv2
 import numpy as np
 import torch
 
@@ -155,19 +155,24 @@ def run_colmap(cfg, workdir: Path, names: list[str], size: tuple[int, int], K_kn
     return poses, dist, pts
 
 
-def undistort_frames(workdir: Path, names: list[str], K: np.ndarray, dist: np.ndarray | None, size) -> None:
-    """``frames/`` -> ``frames_undistorted/`` (same K [4] at the ingested ``size`` (W, H));
-    none without distortion, and a stale folder from an earlier run removed."""
+def undistort_frames(workdir: Path, names: list[str], K: np.ndarray, dist: np.ndarray | None, index) -> None:
+    """``frames/`` -> ``frames_undistorted/`` (same K [4] at the ingested size); none without
+    distortion, and a stale folder from an earlier run removed. Undistorted from COLMAP's
+    larger copy where ingest kept one, then downsized as ingest downsizes: resampled once at
+    the fit's size the frames come out blurred (docs/reconstruction.md, "Lens distortion")."""
     out = workdir / UNDISTORTED
     if out.exists():
         shutil.rmtree(out)
     if dist is None or not (workdir / "frames").is_dir():
         return
-    maps = lens.undistort_maps(K, dist, size)
+    fix = lens.undistorter(K, dist, index.size)
     tmp = workdir / (UNDISTORTED + ".partial")  # readers switch folders only once it is whole
     tmp.mkdir(exist_ok=True)
     for n in names:
-        write_image(tmp / f"{n}.png", lens.undistort(read_image(workdir / "frames" / f"{n}.png"), maps, "image"))
+        img = fix(read_image(workdir / index.sfm_dir / f"{n}.png"), "image")
+        if img.shape[:2] != (index.height, index.width):
+            img = cv2.resize(img, index.size, interpolation=cv2.INTER_AREA)
+        write_image(tmp / f"{n}.png", img)
     tmp.rename(out)
 
 
@@ -206,7 +211,7 @@ def _poses(cfg, workdir: Path, index, known: set[str]) -> dict:
     if dist is not None and not torch.all(Ks == Ks[0]):
         raise InputError(src, "lens distortion with per-frame intrinsics is not supported: one camera per video")
     if index.colour:
-        undistort_frames(workdir, names, Ks[0].numpy(), dist, index.size)
+        undistort_frames(workdir, names, Ks[0].numpy(), dist, index)
     write_cameras(workdir / CAMERAS, dc.Camera(Ks, f64(1), f64(2), (index.height, index.width)), used, source, dist)
     if pts is not None:
         np.save(workdir / "points3D.npy", pts)
