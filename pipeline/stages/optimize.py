@@ -460,7 +460,7 @@ def heading_candidates(doc: dict) -> list[dict]:
     return picked
 
 
-def _choose_heading(cfg, prob: Problem, init: Fit) -> tuple[Fit, dict | None]:
+def _choose_heading(cfg, prob: Problem, init: Fit, progress=None) -> tuple[Fit, dict | None]:
     """``init`` with the similarity of whichever tied heading fits best in a few steps (the
     mean code, each from the same seeded rays); ``init`` itself, and None, when none tie or
     the fit sees no masks: the warp's loss alone barely tells headings apart (the video
@@ -468,6 +468,8 @@ def _choose_heading(cfg, prob: Problem, init: Fit) -> tuple[Fit, dict | None]:
     cands = heading_candidates(init.doc)
     if len(cands) < 2 or cfg.optim.freeze_sim or prob.masks is None:
         return init, None
+    if progress:
+        progress(0, cfg.optim.iters, f"trying align's {len(cands)} tied headings")
     sims = [init.sim] + [Similarity(float(h["scale"]), np.array(h["R"]), np.array(h["t"])) for h in cands[1:]]
     scores = []
     for start in sims:
@@ -522,9 +524,7 @@ def _optimize(cfg, workdir: Path, key: str, progress) -> dict:
     ckpt, notes = _load_checkpoint(workdir, key, prob.dev)
     t0 = time.perf_counter()
     if ckpt is None:
-        if progress and len(heading_candidates(init.doc)) > 1:
-            progress(0, cfg.optim.iters, "trying align's tied headings")
-        init, headings = _choose_heading(cfg, prob, init)
+        init, headings = _choose_heading(cfg, prob, init, progress)
         rng = np.random.default_rng(cfg.seed)
         start_code, start = _start_code(cfg, prob, init)
         code0, restart_scores = _restarts(cfg, prob, init, rng, start_code)
