@@ -203,3 +203,26 @@ def test_lin_resumed_from_a_checkpoint_ends_where_an_uninterrupted_run_does(scen
     assert len({r["loss"] for r in rows[1]}) > 1
     va, vb = (trimesh.load(d / "optim" / "mesh_canonical.ply", process=False).vertices for d in (ref, work))
     assert np.abs(va - vb).max() < 1e-9
+
+
+def test_lin_with_masks_chooses_among_tied_headings_by_its_own_loss(scene, tmp_path):  # noqa: F811
+    """DIST's rule for lin_mask (the same start where headings tie): each tied heading fitted a
+    few steps of lin's own loss, the lowest kept; without masks align's best is kept, as DIST's
+    photometric mode does."""
+    from pipeline.stages.optimize import heading_candidates
+    src, prior = scene
+    base = [src, f"prior_dir={prior}", *FAST, "align.headings=8", "optim.iters=2", "method=lin", "lin.resolution=24",
+            "optim.views_per_step=2"]
+    work = tmp_path / "mask"
+    r = _cli(*base, f"workdir={work}", "lin.w_mask=1")
+    assert r.returncode == 0, r.stderr[-2000:]
+    tied = heading_candidates(json.loads((work / "init.json").read_text()))
+    got = json.loads((work / "optim" / "result.json").read_text())["headings"]
+    assert len(tied) >= 2  # a sphere prior: all tie
+    assert got["headings_deg"] == [x["heading_deg"] for x in tied]
+    assert len(got["loss"]) == len(tied) and got["chosen"] == int(np.argmin(got["loss"]))
+    assert len(set(np.round(got["loss"], 9))) == len(tied)
+    plain = tmp_path / "plain"
+    r = _cli(*base, f"workdir={plain}", "lin.w_mask=0")
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert json.loads((plain / "optim" / "result.json").read_text())["headings"] is None

@@ -24,6 +24,10 @@ evaluation), so that the renderer and the loss are the only differences:
   and the mask's outline. Regularisers as Lin's: ``optim.w_code`` * mean((z - z0)^2) from the
   aligned start z0, ``lin.w_scale`` * -log(s / s0) against shrinking, and the free vertices'.
 
+The start: align's best heading, or, where align's headings tie and the fit sees masks
+(``lin_mask``), whichever of them fits best in a few of this fit's own steps: the rule DIST's
+fit follows (``optimize.choose_heading``), so both start from a heading chosen alike.
+
 Adam with optimize's schedule (``optim.lr_sim``, cosine decay to ``lr_final``), the code's
 own rate ``lin.lr_code`` (a tenth of DIST's: see pipeline/config.py) and ``lin.lr_vert`` for
 the free vertices.
@@ -238,27 +242,10 @@ def _state(code, sim, offsets) -> dict:
             "offsets": None if offsets is None else offsets.detach().clone()}
 
 
-def fit(cfg, workdir: Path, key: str, progress=None) -> dict:
-    """Run the fit; writes ``optim/result.json`` (and ``optim/mesh_canonical.ply`` for the
-    free-vertex variant), ``optim/log.csv`` and a resumable checkpoint."""
-    from .optimize import _load_checkpoint, _params, _save, _set_lr  # one harness: the same schedule and files
-
+def _lin_optimizer(cfg, code, sim, offsets):
+    """Adam over whatever is free: the code (or the vertex offsets) and the similarity, whose
+    translation moves in canonical units as in DIST's fit."""
     lc = cfg.lin
-    if lc.variant not in ("code", "vertices"):
-        raise InputError("lin.variant", f"must be code or vertices, got {lc.variant!r}")
-    prob = LinProblem(cfg, workdir)
-    (workdir / "optim").mkdir(exist_ok=True)
-    init = read_init(workdir)
-    code, sim = _params(init.sim, init.code, cfg)
-    prob.log_scale0, prob.code0 = sim.log_scale.detach().clone(), init.code.detach().clone()
-    base = offsets = edges0 = None
-    if lc.variant == "vertices":
-        v0, faces = decoder_mesh(prob.prior, init.code, lc.resolution)
-        base = (torch.tensor(v0, dtype=torch.float64), faces)
-        offsets = torch.zeros_like(base[0], requires_grad=True)
-        edges, _ = meshops.mesh_edges(faces)
-        edges0 = (edges, float(meshops.edge_lengths(base[0], edges).mean()))
-        code.requires_grad_(False)
     groups = [{"params": [code], "base_lr": lc.lr_code},
               {"params": [sim.log_scale, sim.rot], "base_lr": cfg.optim.lr_sim},
               {"params": [sim.trans], "base_lr": cfg.optim.lr_sim * float(sim.scale.detach())}]
@@ -269,10 +256,61 @@ def fit(cfg, workdir: Path, key: str, progress=None) -> dict:
         raise InputError("optim.freeze_code", "with optim.freeze_sim nothing is left for method=lin to optimise")
     for g in groups:
         g["lr"] = g["base_lr"]
-    opt = torch.optim.Adam(groups)
+    return torch.optim.Adam(groups)
+
+
+def fit(cfg, workdir: Path, key: str, progress=None) -> dict:
+    """Run the fit; writes ``optim/result.json`` (and ``optim/mesh_canonical.ply`` for the
+    free-vertex variant), ``optim/log.csv`` and a resumable checkpoint."""
+    from .optimize import (HEADING_STEPS, _load_checkpoint, _params, _save, _set_lr, choose_heading,  # one harness
+                           tied_start)
+
+    lc = cfg.lin
+    if lc.variant not in ("code", "vertices"):
+        raise InputError("lin.variant", f"must be code or vertices, got {lc.variant!r}")
+    prob = LinProblem(cfg, workdir)
+    (workdir / "optim").mkdir(exist_ok=True)
+    init = read_init(workdir)
+    base = edges0 = None
+    if lc.variant == "vertices":  # the mesh of the aligned mean code, in canonical coordinates
+        v0, faces = decoder_mesh(prob.prior, init.code, lc.resolution)
+        base = (torch.tensor(v0, dtype=torch.float64), faces)
+        edges, _ = meshops.mesh_edges(faces)
+        edges0 = (edges, float(meshops.edge_lengths(base[0], edges).mean()))
+
+    def start(at: Similarity):
+        """Parameters and optimiser from the aligned code at ``at``; the scale prior's s0 is
+        its scale."""
+        code, sim = _params(at, init.code, cfg)
+        prob.log_scale0, prob.code0 = sim.log_scale.detach().clone(), init.code.detach().clone()
+        offsets = None if base is None else torch.zeros_like(base[0], requires_grad=True)
+        if offsets is not None:
+            code.requires_grad_(False)
+        return code, sim, offsets, _lin_optimizer(cfg, code, sim, offsets)
+
+    def probe(at: Similarity, rng: np.random.Generator) -> list[float]:  # for choose_heading, as DIST's
+        code, sim, offsets, opt = start(at)
+        losses = []
+        for it in range(HEADING_STEPS):
+            _set_lr(cfg, opt, it)
+            loss, *_ = prob.loss(code, sim, base, offsets, rng, edges0)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            losses.append(float(loss))
+        return losses
+
     ckpt, notes = _load_checkpoint(workdir, key, "cpu")  # Open3D casts on the CPU: lin stays there
+    resumed = ckpt is not None and ckpt.get("lin_layout") == CKPT_LAYOUT
+    if resumed:
+        headings = ckpt.get("headings")
+        at = tied_start(init, headings).sim
+    else:
+        tied, headings = choose_heading(cfg, init, prob.masks is not None, probe, progress)
+        at = tied.sim
+    code, sim, offsets, opt = start(at)
     t0 = time.perf_counter()
-    if ckpt is not None and ckpt.get("lin_layout") == CKPT_LAYOUT:
+    if resumed:
         st = ckpt["state"]
         code.data.copy_(st["code"])
         for p, v in zip(sim.parameters(), st["sim"]):
@@ -300,7 +338,7 @@ def fit(cfg, workdir: Path, key: str, progress=None) -> dict:
         if (it + 1) % cfg.optim.ckpt_every == 0 or it + 1 == cfg.optim.iters:
             _save(workdir, {"key": key, "layout": OPT_LAYOUT, "lin_layout": CKPT_LAYOUT, "it": it + 1,
                             "state": _state(code, sim, offsets), "opt": opt.state_dict(),
-                            "rng": rng.bit_generator.state, "rows": rows,
+                            "rng": rng.bit_generator.state, "rows": rows, "headings": headings,
                             "elapsed": elapsed + time.perf_counter() - t0})
     write_fit_log(workdir, rows)
     (workdir / REFINED_CAMERAS).unlink(missing_ok=True)  # from an earlier run with refine_cameras
@@ -310,7 +348,9 @@ def fit(cfg, workdir: Path, key: str, progress=None) -> dict:
         extra["mesh"] = MESH
     write_result(workdir, code, Similarity.of(sim), method="lin", variant=lc.variant, iters=cfg.optim.iters,
                  final_loss=rows[-1]["loss"] if rows else None, used_depth=False, used_masks=prob.masks is not None,
-                 seconds=round(elapsed + time.perf_counter() - t0, 2), **extra)
+                 seconds=round(elapsed + time.perf_counter() - t0, 2), headings=headings, **extra)
     return {"method": "lin", "variant": lc.variant, "iters": cfg.optim.iters,
             "final_loss": rows[-1]["loss"] if rows else None, "used_depth": False, "mean_iou": None,
-            "warnings": notes}
+            "warnings": notes,
+            **({} if headings is None else {"heading_deg": headings["headings_deg"][headings["chosen"]],
+                                            "headings_tried": len(headings["headings_deg"])})}

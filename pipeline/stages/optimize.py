@@ -460,20 +460,38 @@ def heading_candidates(doc: dict) -> list[dict]:
     return picked
 
 
-def _choose_heading(cfg, prob: Problem, init: Fit, progress=None) -> tuple[Fit, dict | None]:
-    """``init`` with the similarity of whichever tied heading fits best in a few steps (the
-    mean code, each from the same seeded rays); ``init`` itself, and None, when none tie or
-    the fit sees no masks: the warp's loss alone barely tells headings apart (the video
-    table's car 10001: 0.0503 against 0.0478 for the car turned round, which it preferred)."""
+def choose_heading(cfg, init: Fit, sees_masks: bool, probe, progress=None) -> tuple[Fit, dict | None]:
+    """``init`` with the similarity of whichever tied heading fits best in a few steps;
+    ``init`` itself, and None, when none tie or the fit sees no masks: the warp's loss alone
+    barely tells headings apart (the video table's car 10001: 0.0503 against 0.0478 for the
+    car turned round, which it preferred). ``probe(sim, rng)`` runs the fit's own HEADING_STEPS
+    steps from the mean code at ``sim`` and returns their losses; each gets the same seeded
+    rays, apart from the main fit's stream. Shared by DIST's fit and the Lin-style one, so the
+    two start alike."""
     cands = heading_candidates(init.doc)
-    if len(cands) < 2 or cfg.optim.freeze_sim or prob.masks is None:
+    if len(cands) < 2 or cfg.optim.freeze_sim or not sees_masks:
         return init, None
     if progress:
         progress(0, cfg.optim.iters, f"trying align's {len(cands)} tied headings")
     sims = [init.sim] + [Similarity(float(h["scale"]), np.array(h["R"]), np.array(h["t"])) for h in cands[1:]]
-    scores = []
-    for start in sims:
-        rng = np.random.default_rng(cfg.seed)  # the same rays for each, apart from the main fit's
+    scores = [float(np.mean(probe(start, np.random.default_rng(cfg.seed))[HEADING_STEPS // 2:])) for start in sims]
+    best = int(np.argmin(scores))
+    info = {"headings_deg": [float(h["heading_deg"]) for h in cands], "align_iou": [float(h["iou"]) for h in cands],
+            "loss": scores, "chosen": best}
+    return Fit(init.code, sims[best], init.doc), info
+
+
+def tied_start(init: Fit, headings: dict | None) -> Fit:
+    """The start ``choose_heading`` chose (its ``headings`` record, as a checkpoint keeps it)."""
+    if not headings or not headings["chosen"]:
+        return init
+    h = heading_candidates(init.doc)[headings["chosen"]]
+    return Fit(init.code, Similarity(float(h["scale"]), np.array(h["R"]), np.array(h["t"])), init.doc)
+
+
+def _probe(cfg, prob: Problem, init: Fit):
+    """DIST's ``probe`` for ``choose_heading``: HEADING_STEPS steps from the start code."""
+    def steps(start: Similarity, rng: np.random.Generator) -> list[float]:
         code, sim = _params(start, init.code.to(prob.dev), cfg)
         opt = _optimizer(cfg, code, sim)
         losses = []
@@ -484,11 +502,8 @@ def _choose_heading(cfg, prob: Problem, init: Fit, progress=None) -> tuple[Fit, 
             loss.backward()
             opt.step()
             losses.append(loss.item())
-        scores.append(float(np.mean(losses[HEADING_STEPS // 2:])))
-    best = int(np.argmin(scores))
-    info = {"headings_deg": [float(h["heading_deg"]) for h in cands], "align_iou": [float(h["iou"]) for h in cands],
-            "loss": scores, "chosen": best}
-    return Fit(init.code, sims[best], init.doc), info
+        return losses
+    return steps
 
 
 def _restarts(cfg, prob: Problem, init: Fit, rng: np.random.Generator, code0: torch.Tensor):
@@ -524,7 +539,7 @@ def _optimize(cfg, workdir: Path, key: str, progress) -> dict:
     ckpt, notes = _load_checkpoint(workdir, key, prob.dev)
     t0 = time.perf_counter()
     if ckpt is None:
-        init, headings = _choose_heading(cfg, prob, init, progress)
+        init, headings = choose_heading(cfg, init, prob.masks is not None, _probe(cfg, prob, init), progress)
         rng = np.random.default_rng(cfg.seed)
         start_code, start = _start_code(cfg, prob, init)
         code0, restart_scores = _restarts(cfg, prob, init, rng, start_code)
