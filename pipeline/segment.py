@@ -425,7 +425,9 @@ def contact_gap(masks: np.ndarray, K, R, t, centre: np.ndarray, radius: float, p
     lowest ``contact_slab``, down to the ground). Every leg is its own foot: the legs are lost at
     different heights (pmo_ground chair 10001: the lowest at 9% of the hull's height, others
     at a quarter), and a gap taken under the hull's lowest part alone covered one leg's end.
-    None without a ground plane or where the hull reaches the ground somewhere: the parts of a
+    Only a foot's cells under the tight hull (``hull_sure``) count: a leg lost near the
+    ground ends under what every view holds, while a part of the loose hull alone, beside the
+    object, is where some views' masks strayed (handheld table 10002). None without a ground plane or where the hull reaches the ground somewhere: the parts of a
     vote hull under a table top or a car are partly phantoms (where the cones of the views
     that see past different legs cross), and each became a foot, its column background seen
     from every side (handheld table 10001: 0.7% of the pixels unsure, 0.5% of them object).
@@ -436,7 +438,7 @@ def contact_gap(masks: np.ndarray, K, R, t, centre: np.ndarray, radius: float, p
     if plane is None:
         return none
     X, share, step = hull or vote_hull(masks, K, R, t, centre, radius, plane, cfg.hull_keep)
-    X = X[share >= cfg.hull_keep]
+    X, sure = X[share >= cfg.hull_keep], X[share >= cfg.hull_sure]
     if not len(X):
         return none
     n, d = plane
@@ -458,6 +460,17 @@ def contact_gap(masks: np.ndarray, K, R, t, centre: np.ndarray, radius: float, p
     # And the hull's lowest part as a whole (legs lost at one height; its slab spans them all).
     if kb * step <= cfg.contact_max * (top - kb * step):
         feet.append((kb * step, occ[kb:kb + int(cfg.contact_slab * (top / step - kb)) + 1].any(0)))
+    # A lost leg ends under what every view holds (the tight hull stands over each of its
+    # cells); a part of the loose hull alone, off to the side, is where some views' masks
+    # strayed: its column was a phantom (handheld table 10002: a 970-cell foot beside the
+    # table, nothing tight above any cell of it; align's carve grew into it, scale 1.58 against
+    # 1.10 from the true masks, and the fit failed, Chamfer x1000 238).
+    ab = np.round(np.stack([sure @ e1, sure @ e2], 1) / step).astype(int) - lo
+    ab = ab[(ab >= 0).all(1) & (ab < occ.shape[1:]).all(1)]
+    under_sure = np.zeros(occ.shape[1:], bool)
+    under_sure[ab[:, 0], ab[:, 1]] = True
+    under_sure = cv2.dilate(under_sure.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0  # a level is a noisy slice
+    feet = [(height, cells & under_sure) for height, cells in feet if (cells & under_sure).any()]
     gap = []
     for height, cells in feet:
         cells = cv2.dilate(cells.astype(np.uint8), np.ones((g, g), np.uint8)) > 0

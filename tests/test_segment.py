@@ -143,14 +143,13 @@ def test_contact_gap_is_the_column_between_the_hull_and_the_ground():
     assert not segment.contact_gap(truth, K, R, t, np.zeros(3), 1.0, None, cfg).any()
 
 
-def test_contact_gap_gives_each_lost_leg_its_own_column():
-    """A ball on two legs whose masks lost the legs' lower parts at different heights (one
-    0.4 above the ground, the other 0.2): each leg's lost part, seen between the ground and
-    where its mask ends, is unsure, and nothing away from the legs is. (A gap under the
-    hull's lowest part alone covered the second leg's end and missed the first.)"""
+def _ball_on_two_legs():
+    """16 views round a ball on two legs (world y down, the ground at y = 0.9) whose masks
+    lost the legs' lower parts at different heights: (K, R, t, size, target, grid points
+    [G, 3], the kept part [G] bool, the whole [G] bool, the legs [(x, lowest y kept)])."""
     n, size = 16, (120, 120)
     ang = np.linspace(0, 2 * np.pi, n, endpoint=False)
-    target = np.array([0.0, 0.3, 0.0])  # world y down; the ground at y = 0.9
+    target = np.array([0.0, 0.3, 0.0])
     eyes = target + np.c_[3.0 * np.sin(ang), np.full(n, -1.0), 3.0 * np.cos(ang)]
     cams = dc.Camera.look_at(eyes, target, [0.0, -1.0, 0.0], [130.0, 130.0, 60.0, 60.0], size,
                              dtype=torch.float64)
@@ -161,8 +160,17 @@ def test_contact_gap_gives_each_lost_leg_its_own_column():
     on = lambda x: np.hypot(g[:, 0] - x, g[:, 2]) < 0.05  # noqa: E731
     whole = ball | (on(-0.2) | on(0.2)) & (g[:, 1] > 0.1) & (g[:, 1] < 0.9)
     kept = ball | np.any([on(x) & (g[:, 1] > 0.1) & (g[:, 1] < end) for x, end in legs], 0)
-    masks = np.stack([segment.hull_footprint(g[kept], K[i], R[i], t[i], size, 0.01) for i in range(n)])
-    truth = np.stack([segment.hull_footprint(g[whole], K[i], R[i], t[i], size, 0.01) for i in range(n)])
+    return K, R, t, size, target, g, kept, whole, legs
+
+
+def test_contact_gap_gives_each_lost_leg_its_own_column():
+    """A ball on two legs whose masks lost the legs' lower parts at different heights (one
+    0.4 above the ground, the other 0.2): each leg's lost part, seen between the ground and
+    where its mask ends, is unsure, and nothing away from the legs is. (A gap under the
+    hull's lowest part alone covered the second leg's end and missed the first.)"""
+    K, R, t, size, target, g, kept, whole, legs = _ball_on_two_legs()
+    masks = np.stack([segment.hull_footprint(g[kept], K[i], R[i], t[i], size, 0.01) for i in range(len(K))])
+    truth = np.stack([segment.hull_footprint(g[whole], K[i], R[i], t[i], size, 0.01) for i in range(len(K))])
     cfg = segment.SegmentConfig()
     gap = segment.contact_gap(masks, K, R, t, target, 1.0, (np.array([0.0, -1.0, 0.0]), -0.9), cfg)
     assert not (gap & masks).any()
@@ -172,6 +180,31 @@ def test_contact_gap_gives_each_lost_leg_its_own_column():
         assert lost.sum() > 100 and gap[lost].mean() > 0.95, (x, gap[lost].mean())
     away = np.minimum(*[_ray_distances(K, R, t, size, np.array([x, 0, 0]), 0.2, 0.95) for x, _ in legs]) > 0.2
     assert not gap[away].any()
+
+
+def test_contact_gap_has_no_column_under_a_part_only_some_masks_hold():
+    """A blob beside the legs that three views in four hold (a stray patch of their masks: in
+    the loose hull, not the tight one) begins over nothing, like a lost leg's end, but nothing
+    every view holds stands over it: no column under it (handheld table 10002 had one, and
+    align's carve grew into it), while the legs keep theirs."""
+    K, R, t, size, target, g, kept, whole, legs = _ball_on_two_legs()
+    blob = (np.hypot(g[:, 0], g[:, 2] - 0.45) < 0.05) & (g[:, 1] > 0.5) & (g[:, 1] < 0.6)
+    masks = np.stack([segment.hull_footprint(g[kept | blob] if i % 4 else g[kept], K[i], R[i], t[i], size, 0.01)
+                      for i in range(len(K))])
+    truth = np.stack([segment.hull_footprint(g[whole], K[i], R[i], t[i], size, 0.01) for i in range(len(K))])
+    cfg = segment.SegmentConfig()
+    X, share, _ = hull = segment.vote_hull(masks, K, R, t, target, 1.0, (np.array([0.0, -1.0, 0.0]), -0.9),
+                                           cfg.hull_keep)
+    near_blob = np.linalg.norm(X - [0, 0.55, 0.45], axis=1) < 0.04
+    assert near_blob.any() and (share[near_blob] >= cfg.hull_keep).all() and (share[near_blob] < cfg.hull_sure).all()
+    gap = segment.contact_gap(masks, K, R, t, target, 1.0, (np.array([0.0, -1.0, 0.0]), -0.9), cfg, hull)
+    under = _ray_distances(K, R, t, size, np.array([0, 0, 0.45]), 0.62, 0.88) < 0.04
+    legs_seen = np.minimum(*[_ray_distances(K, R, t, size, np.array([x, 0, 0]), 0.2, 0.95) for x, _ in legs]) < 0.15
+    under &= ~masks & ~legs_seen
+    assert under.sum() > 100 and not gap[under].any(), gap[under].mean()
+    for x, end in legs:
+        lost = (_ray_distances(K, R, t, size, np.array([x, 0, 0]), end + 0.03, 0.87) < 0.03) & truth & ~masks
+        assert lost.sum() > 100 and gap[lost].mean() > 0.95, (x, gap[lost].mean())
 
 
 def test_ground_plane_from_points():
