@@ -427,9 +427,10 @@ def contact_gap(masks: np.ndarray, K, R, t, centre: np.ndarray, radius: float, p
     at a quarter), and a gap taken under the hull's lowest part alone covered one leg's end.
     Only a foot's cells under the tight hull (``hull_sure``) count: a leg lost near the
     ground ends under what every view holds, while a part of the loose hull alone, beside the
-    object, is where some views' masks strayed (handheld table 10002). None without a ground plane or where the hull reaches the ground somewhere: the parts of a
-    vote hull under a table top or a car are partly phantoms (where the cones of the views
-    that see past different legs cross), and each became a foot, its column background seen
+    object, is where some views' masks strayed (handheld table 10002). None without a ground
+    plane or where the hull reaches the ground somewhere: the parts of a vote hull under a
+    table top or a car are partly phantoms (where the cones of the views that see past
+    different legs cross), and each became a foot, its column background seen
     from every side (handheld table 10001: 0.7% of the pixels unsure, 0.5% of them object).
     (pmo_ground chair 10000 with COLMAP's poses: a gap of 16% of the hull's height.)
     ``hull``: ``vote_hull`` of these masks, where the caller has it."""
@@ -446,7 +447,8 @@ def contact_gap(masks: np.ndarray, K, R, t, centre: np.ndarray, radius: float, p
     e1 /= np.linalg.norm(e1)
     e2 = np.cross(n, e1)
     h = X @ n - d  # heights above the ground
-    ij = np.round(np.stack([X @ e1, X @ e2], 1) / step).astype(int)
+    cell = lambda P: np.round(np.stack([P @ e1, P @ e2], 1) / step).astype(int)  # noqa: E731  (on the ground's grid)
+    ij = cell(X)
     lo = ij.min(0) - cfg.contact_grow - 1
     ij -= lo
     k = np.maximum(np.floor(h / step).astype(int), 0)
@@ -465,7 +467,7 @@ def contact_gap(masks: np.ndarray, K, R, t, centre: np.ndarray, radius: float, p
     # strayed: its column was a phantom (handheld table 10002: a 970-cell foot beside the
     # table, nothing tight above any cell of it; align's carve grew into it, scale 1.58 against
     # 1.10 from the true masks, and the fit failed, Chamfer x1000 238).
-    ab = np.round(np.stack([sure @ e1, sure @ e2], 1) / step).astype(int) - lo
+    ab = cell(sure) - lo
     ab = ab[(ab >= 0).all(1) & (ab < occ.shape[1:]).all(1)]
     under_sure = np.zeros(occ.shape[1:], bool)
     under_sure[ab[:, 0], ab[:, 1]] = True

@@ -262,8 +262,8 @@ def _lin_optimizer(cfg, code, sim, offsets):
 def fit(cfg, workdir: Path, key: str, progress=None) -> dict:
     """Run the fit; writes ``optim/result.json`` (and ``optim/mesh_canonical.ply`` for the
     free-vertex variant), ``optim/log.csv`` and a resumable checkpoint."""
-    from .optimize import (HEADING_STEPS, _load_checkpoint, _params, _save, _set_lr, choose_heading,  # one harness
-                           tied_start)
+    from .optimize import (_load_checkpoint, _params, _save, _set_lr, choose_heading, heading_summary,  # one harness
+                           probe_steps, tied_start)
 
     lc = cfg.lin
     if lc.variant not in ("code", "vertices"):
@@ -290,15 +290,7 @@ def fit(cfg, workdir: Path, key: str, progress=None) -> dict:
 
     def probe(at: Similarity, rng: np.random.Generator) -> list[float]:  # for choose_heading, as DIST's
         code, sim, offsets, opt = start(at)
-        losses = []
-        for it in range(HEADING_STEPS):
-            _set_lr(cfg, opt, it)
-            loss, *_ = prob.loss(code, sim, base, offsets, rng, edges0)
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            losses.append(float(loss))
-        return losses
+        return probe_steps(cfg, opt, lambda: prob.loss(code, sim, base, offsets, rng, edges0)[0])
 
     ckpt, notes = _load_checkpoint(workdir, key, "cpu")  # Open3D casts on the CPU: lin stays there
     resumed = ckpt is not None and ckpt.get("lin_layout") == CKPT_LAYOUT
@@ -351,6 +343,4 @@ def fit(cfg, workdir: Path, key: str, progress=None) -> dict:
                  seconds=round(elapsed + time.perf_counter() - t0, 2), headings=headings, **extra)
     return {"method": "lin", "variant": lc.variant, "iters": cfg.optim.iters,
             "final_loss": rows[-1]["loss"] if rows else None, "used_depth": False, "mean_iou": None,
-            "warnings": notes,
-            **({} if headings is None else {"heading_deg": headings["headings_deg"][headings["chosen"]],
-                                            "headings_tried": len(headings["headings_deg"])})}
+            "warnings": notes, **heading_summary(headings)}

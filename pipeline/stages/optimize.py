@@ -473,7 +473,7 @@ def choose_heading(cfg, init: Fit, sees_masks: bool, probe, progress=None) -> tu
         return init, None
     if progress:
         progress(0, cfg.optim.iters, f"trying align's {len(cands)} tied headings")
-    sims = [init.sim] + [Similarity(float(h["scale"]), np.array(h["R"]), np.array(h["t"])) for h in cands[1:]]
+    sims = [init.sim] + [Similarity.parse(h, "init.json") for h in cands[1:]]
     scores = [float(np.mean(probe(start, np.random.default_rng(cfg.seed))[HEADING_STEPS // 2:])) for start in sims]
     best = int(np.argmin(scores))
     info = {"headings_deg": [float(h["heading_deg"]) for h in cands], "align_iou": [float(h["iou"]) for h in cands],
@@ -486,23 +486,36 @@ def tied_start(init: Fit, headings: dict | None) -> Fit:
     if not headings or not headings["chosen"]:
         return init
     h = heading_candidates(init.doc)[headings["chosen"]]
-    return Fit(init.code, Similarity(float(h["scale"]), np.array(h["R"]), np.array(h["t"])), init.doc)
+    return Fit(init.code, Similarity.parse(h, "init.json"), init.doc)
+
+
+def heading_summary(headings: dict | None) -> dict:
+    """The stage summary's ``heading_deg`` and ``headings_tried`` where headings were tried."""
+    if headings is None:
+        return {}
+    return {"heading_deg": headings["headings_deg"][headings["chosen"]],
+            "headings_tried": len(headings["headings_deg"])}
+
+
+def probe_steps(cfg, opt, step_loss) -> list[float]:
+    """HEADING_STEPS steps of ``opt`` on ``step_loss()`` (a fresh loss each call) under the
+    fit's schedule; their losses (a ``probe`` for ``choose_heading``)."""
+    losses = []
+    for it in range(HEADING_STEPS):
+        _set_lr(cfg, opt, it)
+        loss = step_loss()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    return losses
 
 
 def _probe(cfg, prob: Problem, init: Fit):
     """DIST's ``probe`` for ``choose_heading``: HEADING_STEPS steps from the start code."""
     def steps(start: Similarity, rng: np.random.Generator) -> list[float]:
         code, sim = _params(start, init.code.to(prob.dev), cfg)
-        opt = _optimizer(cfg, code, sim)
-        losses = []
-        for it in range(HEADING_STEPS):
-            _set_lr(cfg, opt, it)
-            loss, *_ = prob.loss(code, sim, *prob.sample(rng))
-            opt.zero_grad()
-            loss.backward()
-            opt.step()
-            losses.append(loss.item())
-        return losses
+        return probe_steps(cfg, _optimizer(cfg, code, sim), lambda: prob.loss(code, sim, *prob.sample(rng))[0])
     return steps
 
 
@@ -618,8 +631,7 @@ def _optimize(cfg, workdir: Path, key: str, progress) -> dict:
     write_result(workdir, code, Similarity.of(sim), **result)
     return {"iters": cfg.optim.iters, "final_loss": result["final_loss"], "mean_iou": result["mean_iou_all_views"],
             "used_depth": prob.use_depth, "photo_weight": prob.w_photo, "warnings": notes,
-            **({} if headings is None else {"heading_deg": headings["headings_deg"][headings["chosen"]],
-                                            "headings_tried": len(headings["headings_deg"])})}
+            **heading_summary(headings)}
 
 
 def run(cfg, workdir: Path, progress=None) -> StageResult:
