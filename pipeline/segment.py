@@ -52,7 +52,7 @@ class SegmentConfig:
     hull_keep: float = 0.6  # a voxel is in the loose hull when this share of the views that see it hold it
     hull_sure: float = 0.9  # and in the tight hull at this share
     hull_lost: float = 0.7  # a view whose mask holds less than this share of the tight hull lost part of the object
-    contact_slab: float = 0.1  # the hull's lowest part, as a share of its height, that is extended to the ground
+    contact_slab: float = 0.1  # a foot is what its part covers over this share of the hull's height above it (0: no gap)
     contact_grow: int = 1  # cells (voxels) the extended part is widened by on the ground
     contact_max: float = 0.5  # a longer gap, as a share of the hull's height: the object stands on something else
 
@@ -421,10 +421,11 @@ def contact_gap(masks: np.ndarray, K, R, t, centre: np.ndarray, radius: float, p
     the ground). Those pixels are neither object nor background: the fit leaves them to the
     prior instead of carving the legs away. Each foot of the hull (``_feet``: where a part
     begins over nothing below it) is projected onto the ground (``contact_grow`` cells wider)
-    and extruded from the ground to it, and so is the hull's lowest part as a whole (its
-    lowest ``contact_slab``, down to the ground). Every leg is its own foot: the legs are lost at
+    and extruded from the ground to it. Every leg is its own foot: the legs are lost at
     different heights (pmo_ground chair 10001: the lowest at 9% of the hull's height, others
-    at a quarter), and a gap taken under the hull's lowest part alone covered one leg's end.
+    at a quarter), and a gap taken under the hull's lowest part alone covered one leg's end;
+    nor is that lowest part a foot of its own beside them (it spans the stretchers between
+    the legs, and the column under a stretcher is background from every side).
     Only a foot's cells under the tight hull (``hull_sure``) count: a leg lost near the
     ground ends under what every view holds, while a part of the loose hull alone, beside the
     object, is where some views' masks strayed (handheld table 10002). None without a ground
@@ -458,10 +459,12 @@ def contact_gap(masks: np.ndarray, K, R, t, centre: np.ndarray, radius: float, p
     top, kb = float(h.max()), int(k.min())
     if kb < 2:  # the hull stands on the ground: the parts that start higher are phantoms, if any
         return none
+    # Each foot stops where it meets a part four times its size; the hull's lowest tenth as a
+    # whole has no such bound, and took in what lies between the legs there (pmo_ground chair
+    # 10003: a stretcher and the phantom between the legs beside it, 2890 cells against 57-122
+    # a leg; 5.2% of the pixels unsure, 19% of them object, and the fit laid a bar on the
+    # ground under the stretcher: Chamfer x1000 0.673 against 0.453 from the feet alone).
     feet = _feet(occ, step, top, cfg)
-    # And the hull's lowest part as a whole (legs lost at one height; its slab spans them all).
-    if kb * step <= cfg.contact_max * (top - kb * step):
-        feet.append((kb * step, occ[kb:kb + int(cfg.contact_slab * (top / step - kb)) + 1].any(0)))
     # A lost leg ends under what every view holds (the tight hull stands over each of its
     # cells); a part of the loose hull alone, off to the side, is where some views' masks
     # strayed: its column was a phantom (handheld table 10002: a 970-cell foot beside the

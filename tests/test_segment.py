@@ -207,6 +207,35 @@ def test_contact_gap_has_no_column_under_a_part_only_some_masks_hold():
         assert lost.sum() > 100 and gap[lost].mean() > 0.95, (x, gap[lost].mean())
 
 
+def test_contact_gap_has_no_column_under_a_shelf_between_lost_legs():
+    """A ball on two legs with a shelf between them (0.26 above the ground, in the hull's
+    lowest tenth), the legs lost below 0.2, seen from low cameras that see under the shelf:
+    each leg keeps its column, and the ground under the shelf, background from every side, is
+    not unsure. (A column under the hull's lowest tenth as a whole covered it all; on
+    pmo_ground chair 10003 it spanned the stretchers, and the fit laid a bar on the ground.)"""
+    n, size = 16, (120, 120)
+    ang = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    target = np.array([0.0, 0.3, 0.0])
+    eyes = target + np.c_[3.0 * np.sin(ang), np.full(n, 0.45), 3.0 * np.cos(ang)]  # 0.15 above the ground
+    cams = dc.Camera.look_at(eyes, target, [0.0, -1.0, 0.0], [130.0, 130.0, 60.0, 60.0], size,
+                             dtype=torch.float64)
+    K, R, t = cams.K.numpy(), cams.R.numpy(), cams.t.numpy()
+    g = np.mgrid[-0.5:0.5:0.01, -0.5:0.95:0.01, -0.5:0.5:0.01].reshape(3, -1).T
+    ball = np.linalg.norm(g - [0, -0.1, 0], axis=1) < 0.35
+    shelf = (np.abs(g[:, 0]) < 0.3) & (np.abs(g[:, 2]) < 0.15) & (g[:, 1] > 0.62) & (g[:, 1] < 0.64)
+    legs = ((np.hypot(g[:, 0] + 0.3, g[:, 2]) < 0.05) | (np.hypot(g[:, 0] - 0.3, g[:, 2]) < 0.05)) & (g[:, 1] > 0.05)
+    kept, whole = ball | shelf | legs & (g[:, 1] < 0.7), ball | shelf | legs & (g[:, 1] < 0.9)
+    masks = np.stack([segment.hull_footprint(g[kept], K[i], R[i], t[i], size, 0.01) for i in range(n)])
+    truth = np.stack([segment.hull_footprint(g[whole], K[i], R[i], t[i], size, 0.01) for i in range(n)])
+    gap = segment.contact_gap(masks, K, R, t, target, 1.0, (np.array([0.0, -1.0, 0.0]), -0.9), segment.SegmentConfig())
+    near_legs = [_ray_distances(K, R, t, size, np.array([x, 0, 0]), 0.2, 0.95) for x in (-0.3, 0.3)]
+    for x, near in zip((-0.3, 0.3), near_legs):
+        lost = (_ray_distances(K, R, t, size, np.array([x, 0, 0]), 0.73, 0.87) < 0.03) & truth & ~masks
+        assert lost.sum() > 100 and gap[lost].mean() > 0.95, (x, gap[lost].mean())
+    under = (_ray_distances(K, R, t, size, np.zeros(3), 0.7, 0.88) < 0.04) & ~masks & (np.minimum(*near_legs) > 0.15)
+    assert under.sum() > 100 and not gap[under].any(), (under.sum(), gap[under].mean())
+
+
 def test_ground_plane_from_points():
     rng = np.random.default_rng(0)
     up = np.array([0.0, -1.0, 0.0])  # OpenCV world: y down
