@@ -151,3 +151,30 @@ def test_vertex_colours_come_from_the_frames_that_see_each_vertex(tmp_path):
     left = verts[:, 0] < 0
     assert (rgb[:8][left[:8]] == [255, 0, 0]).all() and (rgb[:8][~left[:8]] == [0, 0, 255]).all()
     assert (rgb[8] == 128).all()  # hidden behind the small square
+
+
+def test_vertex_colours_of_a_mesh_with_more_vertices_than_remap_takes_in_one_map(tmp_path):
+    """40000 vertices (remap's maps end below 32767 rows): each takes the colour of the pixel it
+    projects to, as a direct lookup gives it (a smooth image, bilinear between pixel centres)."""
+    import cv2
+
+    from pipeline.stages.export import vertex_colours
+    from pipeline.stages.lin import Raycaster
+
+    yy, xx = np.mgrid[0:64, 0:64]
+    img = np.stack([xx * 2, yy * 2, np.full_like(xx, 50)], -1).astype(np.uint8)  # BGR ramps
+    (tmp_path / "frames").mkdir()
+    cv2.imwrite(str(tmp_path / "frames" / "a.png"), img)
+    g = np.stack(np.meshgrid(np.linspace(-0.5, 0.5, 200), np.linspace(-0.5, 0.5, 200)), -1).reshape(-1, 2)
+    verts = np.c_[g, np.full(len(g), 2.0)]  # a plane facing the camera, 40000 vertices
+    i = np.arange(199)[:, None] * 200 + np.arange(199)[None]
+    faces = np.concatenate([np.stack([i, i + 1, i + 201], -1).reshape(-1, 3), np.stack([i, i + 201, i + 200], -1).reshape(-1, 3)])
+    cams = dc.Camera(torch.tensor([[50.0, 50.0, 32.0, 32.0]]), torch.eye(3)[None], torch.zeros(1, 3), (64, 64))
+    rgb = vertex_colours(verts, Raycaster(verts, faces), cams, ["a"], tmp_path, views=1)
+    u, v = 50.0 * verts[:, 0] / 2.0 + 32.0, 50.0 * verts[:, 1] / 2.0 + 32.0  # pixel positions, centres at +0.5
+    inner = (u > 1) & (u < 63) & (v > 1) & (v < 63)
+    assert len(verts) > 32767 and inner.sum() > 30000
+    # RGB out: red is the BGR image's third channel (50), green its rows' ramp, blue its columns'.
+    np.testing.assert_allclose(rgb[inner, 2], 2 * (u[inner] - 0.5), atol=0.6)
+    np.testing.assert_allclose(rgb[inner, 1], 2 * (v[inner] - 0.5), atol=0.6)
+    assert (rgb[inner, 0] == 50).all()

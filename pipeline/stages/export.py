@@ -29,6 +29,20 @@ NAME = "export"
 KEY_FIGURE = "faces"
 
 
+def _bilinear(img: np.ndarray, uv: np.ndarray) -> np.ndarray:
+    """``img`` [H, W, C] float32 sampled bilinearly at pixel positions ``uv`` [V, 2] (centres at
+    +0.5, docs/conventions.md), the border replicated: [V, C].
+
+    OpenCV's remap takes maps of fewer than 32767 rows and columns, and a mesh can have more
+    vertices than that (the blobs of a failed fit, handheld table 10004 from estimated masks,
+    stopped export here): the positions go to remap as rows of 1024."""
+    n, cols = len(uv), 1024
+    rows = max(1, -(-n // cols))
+    maps = [np.pad(uv[:, k] - 0.5, (0, rows * cols - n)).astype(np.float32).reshape(rows, cols) for k in (0, 1)]
+    out = cv2.remap(img, maps[0], maps[1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    return out.reshape(rows * cols, -1)[:n]
+
+
 def vertex_colours(world: np.ndarray, caster: Raycaster, cams: dc.Camera, names: list[str], workdir: Path,
                    views: int) -> np.ndarray:
     """RGB uint8 [V, 3] of the world-frame mesh's vertices [V, 3] (``caster`` holds that
@@ -49,9 +63,7 @@ def vertex_colours(world: np.ndarray, caster: Raycaster, cams: dc.Camera, names:
         visible = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < W) & (uv[:, 1] >= 0) & (uv[:, 1] < H) \
             & (hit >= dist * (1 - 2e-3))
         img = read_frame(workdir, names[i], rgb=True).astype(np.float32)
-        # Pixel centres at +0.5 (docs/conventions.md): remap samples at integer positions.
-        px = cv2.remap(img, (uv[:, 0] - 0.5).astype(np.float32)[:, None], (uv[:, 1] - 0.5).astype(np.float32)[:, None],
-                       cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)[:, 0]
+        px = _bilinear(img, uv)
         total[visible] += px[visible]
         seen[visible] += 1
     out = np.full((len(world), 3), 128.0)
