@@ -103,3 +103,24 @@ def test_masks_sides_run_one_fit_and_a_rerun_adds_the_other(tmp_path, monkeypatc
     assert "| s | 0.900 | n/a | 3.000 | n/a |" in masks.table([one], args)
     both = masks.reconstruct(res, tmp_path)
     assert calls == ["estimate", "given"] and masks._ratio(both) == 1.5
+
+
+def test_masks_a_failed_fit_is_tried_again_on_a_rerun(tmp_path, monkeypatch):
+    """A side whose dist-recon failed is kept as failed in iou.json, and the next run fits it
+    again (handheld table 10004's export failed once; its kept failure hid the fit for good)."""
+    from pipeline.experiments import masks
+
+    (tmp_path / "runs" / "s").mkdir(parents=True)
+    calls, ok = [], []
+
+    def fit(scene, run, category, which, log, overrides):
+        calls.append(which)
+        return {"chamfer_x1000": 3.0} if which == "given" or ok else {"failed": "dist-recon estimate"}
+
+    monkeypatch.setattr(masks, "_fit", fit)
+    res = {"tag": "s", "category": "chair", "mean_iou": 0.9}
+    first = masks.reconstruct(res, tmp_path)
+    assert calls == ["estimate", "given"] and masks._ratio(first) is None
+    ok.append(True)
+    again = masks.reconstruct(res, tmp_path)
+    assert calls == ["estimate", "given", "estimate"] and masks._ratio(again) == 1.0

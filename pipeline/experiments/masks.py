@@ -118,7 +118,7 @@ def reconstruct(res: dict, work: Path, variant: str = "", overrides: list[str] =
     elif variant:  # ``res`` is the scene's iou.json: the default's fits are not the variant's
         res = {k: v for k, v in res.items() if k not in ("recon", "overrides")}
     recon = dict(res.get("recon", {}))
-    todo = [k for k in sides if k not in recon]
+    todo = [k for k in sides if k not in recon or "failed" in recon[k]]  # a failed fit is tried again
     if not todo:
         return res
     runs = {"estimated": work / "runs" / tag, "true": work / "runs" / f"{tag}-true"}
