@@ -191,15 +191,6 @@ def sweep_scores(i: int, grey: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.n
         hyps += [(n_i, plane[1] + h + n_i @ t[i], "level")
                  for h in np.linspace(0.03 * radius, top, cfg.level_planes) if h > 0]
     for n_h, z, kind in hyps:
-        inside = np.zeros((H, W), bool)  # infinity and the ground: background
-        if kind in ("sweep", "level", "far") and np.isfinite(z):
-            lam = z / (pix @ n_h)  # each pixel's z-depth on this plane
-            X = C + lam[..., None] * ray_w
-            inside = (lam > 0) & (np.linalg.norm(X - centre, axis=-1) < radius)
-            if plane is not None:
-                n, d = plane
-                inside &= X @ n - d > 0.015 * radius
-        with_fine = inside.any()  # the small window only counts at an object depth
         scores, fines = [], []
         for j in nbrs:
             Rij = R[j] @ R[i].T
@@ -211,15 +202,20 @@ def sweep_scores(i: int, grey: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.n
             valid = cv2.warpPerspective(ones, Hm, (W, H), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
                                         borderMode=cv2.BORDER_CONSTANT, borderValue=0) > 0
             scores.append(_ncc(a, a_mu, a_var, warped, valid, w, min_var))
-            if with_fine:
-                fines.append(_ncc(a, f_mu, f_var, warped, valid, cfg.fine_window, 1.0))
-        scores = np.stack(scores)
-        if with_fine:
-            best_of = np.argsort(scores, 0)[-cfg.best_of:]  # the small window's score from the same neighbours
-            s = np.take_along_axis(scores, best_of, 0).mean(0)
-            fine = np.where(inside & (s > obj), np.take_along_axis(np.stack(fines), best_of, 0).mean(0), fine)
-        else:
-            s = np.sort(scores, 0)[-cfg.best_of:].mean(0)
+            fines.append(_ncc(a, f_mu, f_var, warped, valid, cfg.fine_window, 1.0))
+        scores, fines = np.stack(scores), np.stack(fines)
+        best_of = np.argsort(scores, 0)[-cfg.best_of:]  # the small window's score from the same neighbours
+        s = np.take_along_axis(scores, best_of, 0).mean(0)
+        s_fine = np.take_along_axis(fines, best_of, 0).mean(0)
+        inside = np.zeros((H, W), bool)  # infinity and the ground: background
+        if kind in ("sweep", "level", "far") and np.isfinite(z):
+            lam = z / (pix @ n_h)  # each pixel's z-depth on this plane
+            X = C + lam[..., None] * ray_w
+            inside = (lam > 0) & (np.linalg.norm(X - centre, axis=-1) < radius)
+            if plane is not None:
+                n, d = plane
+                inside &= X @ n - d > 0.015 * radius
+        fine = np.where(inside & (s > obj), s_fine, fine)
         obj = np.where(inside, np.maximum(obj, s), obj)
         bg = np.where(inside, bg, np.maximum(bg, s))
         if points_out is not None and kind != "ground" and np.isfinite(z):
