@@ -11,9 +11,8 @@ any) give its radius and the ground it stands on. Then, per view:
    ground, infinity) its background score. The two best neighbours count, so that a pixel
    occluded in one neighbour still matches in another.
 2. **GrabCut** (OpenCV) from those scores: confident object / background pixels as hard
-   labels (``hard_labels``: the object's pulled in by half a window, parts thinner than a
-   window kept where a small window matches as well), the rest as probable ones, everything
-   whose ray misses the ball as background; specks apart from the main part dropped.
+   labels, the rest as probable ones, everything whose ray misses the ball as background;
+   specks apart from the main part dropped.
 3. **Vote hull** (``hull_passes``): the views vote on voxels (a voxel is in the loose hull
    when ``hull_keep`` of the views that see it hold it, in the tight one at ``hull_sure``),
    and each view's GrabCut runs again with its stereo labels kept, background outside the
@@ -46,8 +45,6 @@ class SegmentConfig:
     other_planes: int = 24  # nearer and farther ones, and infinity
     level_planes: int = 16  # planes level with the ground through the object's ball
     window: int = 7  # NCC window (pixels)
-    fine_window: int = 3  # a second, small window: does a pixel itself match at its object depth (thin parts)
-    thin_ncc: float = 0.8  # its NCC there for a thin part's pixel to be sure object (above 1: no thin parts)
     min_texture: float = 4.0  # grey-level std below which a window decides nothing
     confident: float = 0.15  # score margin for a hard label
     grabcut_iters: int = 5
@@ -143,12 +140,10 @@ def _ncc(a: np.ndarray, a_mu, a_var, b: np.ndarray, valid: np.ndarray, w: int, m
 
 def sweep_scores(i: int, grey: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarray, nbrs: list[int],
                  centre: np.ndarray, radius: float, plane, cfg: SegmentConfig,
-                 points_out: list | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(object score, background score, fine score) [H, W] of view ``i``: the best NCC over
-    depth planes whose point lies in the object's region, over the others, and the NCC in the
-    small ``fine_window`` at the plane of the object score (``hard_labels``). ``points_out``: a
-    list that gets the world points [M, 3] of the pixels matched best (NCC > 0.8) at a finite
-    depth."""
+                 points_out: list | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """(object score, background score) [H, W] of view ``i``: the best NCC over depth planes
+    whose point lies in the object's region, and over the others. ``points_out``: a list that
+    gets the world points [M, 3] of the pixels matched best (NCC > 0.8) at a finite depth."""
     N, H, W = grey.shape
     Ki = cv_matrix(K[i])
     Ki_inv = np.linalg.inv(Ki)
@@ -168,11 +163,9 @@ def sweep_scores(i: int, grey: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.n
     a = grey[i]
     w = cfg.window
     a_mu, a_var = _ncc_parts(a, w)
-    f_mu, f_var = _ncc_parts(a, cfg.fine_window)
     min_var = cfg.min_texture ** 2
     obj = np.full((H, W), -1.0, np.float32)
     bg = np.full((H, W), -1.0, np.float32)
-    fine = np.full((H, W), -1.0, np.float32)
     ones = np.ones((H, W), np.float32)
     best = np.full((H, W), -1.0, np.float32)
     best_z = np.zeros((H, W))
@@ -191,7 +184,7 @@ def sweep_scores(i: int, grey: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.n
         hyps += [(n_i, plane[1] + h + n_i @ t[i], "level")
                  for h in np.linspace(0.03 * radius, top, cfg.level_planes) if h > 0]
     for n_h, z, kind in hyps:
-        scores, fines = [], []
+        scores = []
         for j in nbrs:
             Rij = R[j] @ R[i].T
             tij = t[j] - Rij @ t[i]
@@ -202,11 +195,7 @@ def sweep_scores(i: int, grey: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.n
             valid = cv2.warpPerspective(ones, Hm, (W, H), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP,
                                         borderMode=cv2.BORDER_CONSTANT, borderValue=0) > 0
             scores.append(_ncc(a, a_mu, a_var, warped, valid, w, min_var))
-            fines.append(_ncc(a, f_mu, f_var, warped, valid, cfg.fine_window, 1.0))
-        scores, fines = np.stack(scores), np.stack(fines)
-        best_of = np.argsort(scores, 0)[-cfg.best_of:]  # the small window's score from the same neighbours
-        s = np.take_along_axis(scores, best_of, 0).mean(0)
-        s_fine = np.take_along_axis(fines, best_of, 0).mean(0)
+        s = np.sort(np.stack(scores), 0)[-cfg.best_of:].mean(0)
         inside = np.zeros((H, W), bool)  # infinity and the ground: background
         if kind in ("sweep", "level", "far") and np.isfinite(z):
             lam = z / (pix @ n_h)  # each pixel's z-depth on this plane
@@ -215,7 +204,6 @@ def sweep_scores(i: int, grey: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.n
             if plane is not None:
                 n, d = plane
                 inside &= X @ n - d > 0.015 * radius
-        fine = np.where(inside & (s > obj), s_fine, fine)
         obj = np.where(inside, np.maximum(obj, s), obj)
         bg = np.where(inside, bg, np.maximum(bg, s))
         if points_out is not None and kind != "ground" and np.isfinite(z):
@@ -224,29 +212,7 @@ def sweep_scores(i: int, grey: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.n
     if points_out is not None:
         sel = best > 0.8
         points_out.append(C + best_z[sel][:, None] * ray_w[sel])  # z-depth times the z = 1 ray
-    return obj, bg, fine
-
-
-def hard_labels(obj: np.ndarray, bg: np.ndarray, fine: np.ndarray, allowed: np.ndarray,
-                cfg: SegmentConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(sure object, sure background, what the stereo is sure of) [H, W] bool from a view's
-    ``sweep_scores``, object labels only where ``allowed``.
-
-    A window straddling the outline matches at the object's depth on both sides of it, so the
-    sure object pixels are pulled in by half a window; that erosion also takes every part
-    thinner than a window whole (the legs of pmo_ground table 10002 from half their height
-    down, and GrabCut, the legs' brown being the gravel's, left them out). A thin part's pixel
-    is sure object again where the small window matches at its object depth too
-    (``thin_ncc``), it is joined to the eroded object, and it lies beyond a window of it (the
-    band the erosion trims round a thick part is background as often as not: taking it back
-    filled the gaps between a backrest's slats)."""
-    sure = (obj > bg + cfg.confident) & (obj > 0.5) & allowed
-    fg = cv2.erode(sure.astype(np.uint8), np.ones((cfg.window, cfg.window), np.uint8)) > 0
-    thin = sure & (fine > cfg.thin_ncc) & ~(cv2.dilate(fg.astype(np.uint8), np.ones((cfg.window, cfg.window), np.uint8)) > 0)
-    if thin.any() and fg.any():
-        _, lab = cv2.connectedComponents((sure & (fine > cfg.thin_ncc) | fg).astype(np.uint8), connectivity=8)
-        fg |= thin & np.isin(lab, np.unique(lab[fg]))
-    return fg, (bg > obj + cfg.confident) & (bg > 0.5), sure
+    return obj, bg
 
 
 def ball_footprint(K, R, t, centre: np.ndarray, radius: float, size: tuple[int, int]) -> np.ndarray:
@@ -564,10 +530,15 @@ def estimate_masks(frames: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarr
     plane = ground_plane(points, up, centre, dist, rng, 0.02 if stereo else 0.01) if points is not None else None
     radius = object_ball(points, plane, centre, dist)
     masks, hard = [], []
+    # A window straddling the outline matches at the object's depth on both sides of it:
+    # hard object labels are pulled in by half a window.
+    shrink = np.ones((cfg.window, cfg.window), np.uint8)
     for i in range(N):
-        obj, bg, fine = sweep_scores(i, grey, K, R, t, nbrs_of(i), centre, radius, plane, cfg)
+        obj, bg = sweep_scores(i, grey, K, R, t, nbrs_of(i), centre, radius, plane, cfg)
         allowed = ball_footprint(K[i], R[i], t[i], centre, radius, (H, W))
-        fg_hard, bg_hard, sure = hard_labels(obj, bg, fine, allowed, cfg)
+        sure = (obj > bg + cfg.confident) & (obj > 0.5) & allowed
+        fg_hard = cv2.erode(sure.astype(np.uint8), shrink) > 0
+        bg_hard = (bg > obj + cfg.confident) & (bg > 0.5)
         m = grabcut(frames[i], fg_hard, bg_hard, (obj > bg + 0.05) & (obj > 0.3), allowed, cfg.grabcut_iters)
         # The object is the part the stereo is sure of, not a patch of background GrabCut
         # liked better (a table seen edge-on: its thin top gave few sure pixels).

@@ -2,7 +2,6 @@
 against the simulator's true masks, and observe choosing given / estimated / no masks."""
 from __future__ import annotations
 
-import dataclasses
 import json
 import shutil
 from pathlib import Path
@@ -235,63 +234,6 @@ def test_contact_gap_has_no_column_under_a_shelf_between_lost_legs():
         assert lost.sum() > 100 and gap[lost].mean() > 0.95, (x, gap[lost].mean())
     under = (_ray_distances(K, R, t, size, np.zeros(3), 0.7, 0.88) < 0.04) & ~masks & (np.minimum(*near_legs) > 0.15)
     assert under.sum() > 100 and not gap[under].any(), (under.sum(), gap[under].mean())
-
-
-def _lookup(tex: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    n = tex.shape[0]
-    return cv2.remap(tex, ((a % 1) * n).astype(np.float32), ((b % 1) * n).astype(np.float32), cv2.INTER_LINEAR,
-                     borderMode=cv2.BORDER_WRAP)
-
-
-def _plate_on_a_rod(n=5, size=(120, 120)):
-    """Five views from 2 m of a textured plate (z = 0, |x| < 0.4, -0.8 < y < -0.5; world y
-    down) held up by a rod 6 pixels across (x^2 + z^2 = 0.04^2, |y| < 0.5) before a textured
-    wall at z = 1.5, ray cast in closed form: (grey [n, H, W], K, R, t, the object's pixels,
-    the rod's pixels below the plate) of view n // 2."""
-    rng = np.random.default_rng(0)
-    tex = [cv2.GaussianBlur(rng.uniform(0, 255, (256, 256)).astype(np.float32), (0, 0), 1.5) for _ in range(2)]
-    eyes = np.c_[np.linspace(-0.4, 0.4, n), np.full(n, -0.15), np.full(n, -2.0)]
-    cams = dc.Camera.look_at(eyes, np.zeros(3), [0.0, -1.0, 0.0], [150.0, 150.0, 60.0, 60.0], size,
-                             dtype=torch.float64)
-    K, R, t = cams.K.numpy(), cams.R.numpy(), cams.t.numpy()
-    v, u = np.mgrid[0:size[0], 0:size[1]] + 0.5
-    grey, obj, rod = [], [], []
-    for k, r, tt in zip(K, R, t):
-        d = np.stack([(u - k[2]) / k[0], (v - k[3]) / k[1], np.ones_like(u)], -1) @ r
-        o = -r.T @ tt
-        P = o + ((1.5 - o[2]) / d[..., 2])[..., None] * d
-        img = _lookup(tex[0], P[..., 0] / 8, P[..., 1] / 8)
-        a, b = d[..., 0] ** 2 + d[..., 2] ** 2, 2 * (o[0] * d[..., 0] + o[2] * d[..., 2])
-        disc = b * b - 4 * a * (o[0] ** 2 + o[2] ** 2 - 0.04 ** 2)
-        P = o + ((-b - np.sqrt(np.maximum(disc, 0))) / (2 * a))[..., None] * d
-        on_rod = (disc > 0) & (np.abs(P[..., 1]) < 0.5)
-        img = np.where(on_rod, _lookup(tex[1], P[..., 0] / 4, P[..., 1] / 4), img)
-        P = o + (-o[2] / d[..., 2])[..., None] * d
-        plate = (np.abs(P[..., 0]) < 0.4) & (P[..., 1] > -0.8) & (P[..., 1] < -0.5)
-        grey.append(np.where(plate, _lookup(tex[1], P[..., 0] / 4, P[..., 1] / 4), img).astype(np.float32))
-        obj.append(on_rod | plate)
-        rod.append(on_rod & ~plate)
-    return np.stack(grey), K, R, t, obj[n // 2], rod[n // 2]
-
-
-def test_hard_labels_keep_a_part_thinner_than_the_window():
-    """The stereo is sure of most of a rod 6 pixels across, and the erosion by its 7-pixel
-    window (the outline's half window of background) took all of it: the rod's lower half,
-    away from the plate, is sure object again (0.9% of it -> 40%) where the 3-pixel window
-    matches as well. Of
-    what it adds, nothing lies more than a pixel off the object."""
-    grey, K, R, t, obj, rod = _plate_on_a_rod()
-    cfg = segment.SegmentConfig()
-    scores = segment.sweep_scores(2, grey, K, R, t, [0, 1, 3, 4], np.zeros(3), 0.9, None, cfg)
-    allowed = np.ones(obj.shape, bool)
-    fg, bg, sure = segment.hard_labels(*scores, allowed, cfg)
-    eroded, _, _ = segment.hard_labels(*scores, allowed, dataclasses.replace(cfg, thin_ncc=2.0))
-    low = rod.copy()
-    low[: obj.shape[0] // 2] = False  # the rod's lower half in the image
-    assert low.sum() > 150 and sure[low].mean() > 0.5
-    assert eroded[low].mean() < 0.05 and fg[low].mean() > 0.3, (eroded[low].mean(), fg[low].mean())  # 0.009, 0.40
-    near = cv2.dilate(obj.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0
-    assert (eroded <= fg).all() and not (fg & ~near).any() and not (bg & obj & ~near).sum() > 0.01 * obj.sum()
 
 
 def test_ground_plane_from_points():
