@@ -9,7 +9,7 @@ from scipy.spatial.transform import Rotation
 
 import dist_core as dc
 from dist_core import analytic as A
-from pipeline.stages.align import _normalisation, up_direction, visual_hull
+from pipeline.stages.align import _normalisation, azimuth_gap, up_direction, visual_hull
 from pipeline.stages.optimize import outline_band, pixel_uv, ray_weights
 
 Q = Rotation.from_rotvec([1.2, -2.0, 0.7]).as_matrix()  # an arbitrary world frame (139 degrees)
@@ -166,3 +166,72 @@ def test_the_hull_of_an_object_seen_from_one_side_is_carved_by_views_it_lies_out
     both = dc.Camera(torch.cat([cams.K, away.K]), torch.cat([cams.R, away.R]), torch.cat([cams.t, away.t]), cams.size)
     hull2, _ = visual_hull(both, np.concatenate([masks, np.zeros((3, 120, 120), bool)]), 48)
     assert len(hull2) > 0.8 * len(hull)
+
+
+def _table():
+    """A long low table normalised as DeepSDF's shapes are (bounding box centred, its
+    half-diagonal 1 / 1.03): a top and four legs, closed-form boxes."""
+    legs = [A.Box((0.05, 0.31, 0.05), (x, -0.04, z)) for x in (-0.72, 0.72) for z in (-0.35, 0.35)]
+    return A.Union(A.Box((0.8, 0.04, 0.43), (0.0, 0.31, 0.0)), *legs)
+
+
+def test_azimuth_gap_tells_an_orbit_from_a_sweep():
+    up, centre = np.array([0.0, 1.0, 0.0]), np.zeros(3)
+    ring = lambda az: np.stack([np.sin(az), 0.5 + 0 * az, np.cos(az)], 1) * 2.5  # noqa: E731
+    assert abs(azimuth_gap(ring(np.radians(np.arange(0, 360, 15))), up, centre) - 15) < 1e-6
+    assert abs(azimuth_gap(ring(np.radians(np.linspace(-70, 70, 15))), up, centre) - 220) < 1e-6
+    # In any world frame: the gap is about the given up.
+    assert abs(azimuth_gap(ring(np.radians(np.linspace(-70, 70, 15))) @ Q.T, Q @ up, centre) - 220) < 1e-6
+
+
+def _sweep(field, s, R, t):
+    """Cameras on a phone-like sweep of 140 degrees at 32 degrees elevation around ``t``, and
+    their closed-form masks [15, 120, 160] of ``field`` placed by x_w = s R x_c + t."""
+    from helpers import truth
+
+    az, el = np.radians(np.linspace(-70, 70, 15)), math.radians(32)
+    eyes = t + 3.0 * np.stack([np.cos(el) * np.sin(az), np.full_like(az, math.sin(el)), np.cos(el) * np.cos(az)], 1)
+    world = dc.Camera.look_at(eyes, t.tolist(), [0, 1, 0], (140.0, 140.0, 80.0, 60.0), (120, 160), dtype=torch.float64)
+    canon = dc.Camera(world.K, world.R @ torch.tensor(R), (world.R @ torch.tensor(t) + world.t) / s, world.size)
+    masks = torch.isfinite(truth(field, canon)[0]).numpy()
+    assert masks.any((1, 2)).all()
+    return world, masks
+
+
+def test_the_box_that_fits_the_outlines_best_gives_the_objects_axes():
+    """A table turned by 37 degrees (off the 7.5-degree grid): the box heading is 37 modulo a
+    quarter turn, and sharp; a ball has no axes: no heading is much better than another."""
+    from pipeline.stages.align import BOX_AXES, box_heading, mask_boxes
+
+    t = np.array([0.2, 0.5, -0.3])
+    world, masks = _sweep(_table(), 1.3, Rotation.from_euler("y", 37, degrees=True).as_matrix(), t)
+    hull, _ = visual_hull(world, masks, 48)
+    heading, sharpness = box_heading(world, *mask_boxes(masks), hull, np.eye(3))
+    assert abs(math.degrees(heading) - 37) < 1.0, math.degrees(heading)
+    assert sharpness < 0.5 * BOX_AXES, sharpness
+    world, masks = _sweep(A.Sphere(0.8), 1.3, np.eye(3), t)
+    hull, _ = visual_hull(world, masks, 48)
+    assert box_heading(world, *mask_boxes(masks), hull, np.eye(3))[1] > 0.8
+
+
+def test_the_box_of_the_outlines_places_what_the_open_arc_hull_gets_wrong():
+    """The same table, placed by a known similarity and seen from the sweep: the hull cannot
+    close behind, above or below it, so its normalisation overstates the scale and moves the
+    centre; the box fitted to the masks' bounding boxes gives both (the table is normalised,
+    so the box's half-diagonal times 1.03 is the similarity's scale)."""
+    from pipeline.stages.align import fit_box, mask_boxes
+
+    s, R, t = 1.3, Rotation.from_euler("y", 30, degrees=True).as_matrix(), np.array([0.2, 0.5, -0.3])
+    world, masks = _sweep(_table(), s, R, t)
+    hull, voxel = visual_hull(world, masks, 48)
+    c0, s0 = _normalisation(hull, voxel, R)
+    # The open hull: 13% too big, 0.28 off (mostly below and behind the table).
+    assert s0 > 1.1 * s and np.linalg.norm(c0 - t) > 0.1 * s, (s0, c0)
+    boxes, free = mask_boxes(masks)
+    assert 0 < (~free).any(1).sum() < len(free)  # a few views cut the table at the frame's border
+    c, half, rms = fit_box(world, boxes, free, hull, R)
+    # The legs stand 0.08 in from the top's corners, so the box's lower corners overhang the
+    # outlines and it comes out a little low (0.42 against 0.455 half-height).
+    assert np.allclose(half / (s * np.array([0.8, 0.35, 0.43])), 1, atol=0.1), half
+    assert np.linalg.norm(c - t) < 0.04 * s, c  # 0.025 (the hull: 0.21)
+    assert abs(1.03 * np.linalg.norm(half) / s - 1) < 0.03 and rms < 2.0, (half, rms)

@@ -336,8 +336,12 @@ def test_killed_optimize_resumes_to_the_same_result(scene, tmp_path):
     da, db = np.array(a["camera_updates"]["delta"]), np.array(b["camera_updates"]["delta"])
     assert np.abs(da).max() > 1e-4  # the cameras did move
     np.testing.assert_allclose(da, db, rtol=0, atol=1e-6)
-    log = (work / "optim" / "log.csv").read_text().splitlines()[0]
+    lines = (work / "optim" / "log.csv").read_text().splitlines()
+    log = lines[0]
     assert "photo" in log and "cameras" in log
+    # The stage's seconds count the steps before the kill too (the log's are cumulative).
+    done = json.loads((work / "optimize.done.json").read_text())
+    assert done["seconds"] >= float(lines[-1].split(",")[log.split(",").index("seconds")])
     refined = json.loads((work / "optim" / "cameras.json").read_text())
     given = json.loads((work / "cameras.json").read_text())
     assert [f["name"] for f in refined["frames"]] == [f["name"] for f in given["frames"]]

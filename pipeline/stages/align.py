@@ -7,6 +7,16 @@
   world's arbitrary axes, COLMAP's for instance, is off-centre for a rotated object), scaled
   so the canonical unit sphere holds the hull with DeepSDF's 1.03 (estimated masks: their
   unsure pixels, the gap down to the ground, count as object in the carve);
+- on an open arc (the cameras' directions leave a gap wider than ``OPEN_ARC_DEG`` about up,
+  as a phone's sweep does) the hull is open behind the object and above and below it: views
+  from one side at one elevation cannot carve there (a table 0.74 tall came out 1.85, its
+  scale 1.39 against 1.00). There the box that best projects onto the masks' bounding boxes
+  in every view (``fit_box``: least squares in pixels, centre and half-sizes free) places each
+  hypothesis instead, centred on the box and scaled to its half-diagonal with the same 1.03
+  (nine hand-held scenes: scale 0.95-0.99, centre within 0.02-0.06 of the truth, 0.14 for a
+  round table); and where such a box fits sharply better at one heading than at others
+  (``box_heading``, the object has axes) that heading's four quarter turns are the only
+  hypotheses;
 - up: the direction perpendicular to the cameras' image x axes (cameras are held level),
   signed by their mean up;
 - heading: ``cfg.align.headings`` rotations about up, each scored by the silhouette IoU of
@@ -93,6 +103,98 @@ def up_direction(cams: dc.Camera) -> np.ndarray:
     return n if n @ cam_up > 0 else -n
 
 
+# The widest gap (degrees) in the cameras' directions about up beyond which the hull is not
+# trusted for size: pmo's orbit leaves 15, a phone's 140-degree sweep 220.
+OPEN_ARC_DEG = 90.0
+
+
+def azimuth_gap(centers: np.ndarray, up: np.ndarray, centre: np.ndarray) -> float:
+    """The widest gap in degrees between the directions of the camera ``centers`` [N, 3] from
+    ``centre`` [3], as seen looking down ``up`` (360 for one camera)."""
+    e1 = np.cross(up, [1.0, 0.0, 0.0] if abs(up[0]) < 0.9 else [0.0, 0.0, 1.0])
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(up, e1)
+    d = centers - centre
+    az = np.sort(np.degrees(np.arctan2(d @ e2, d @ e1)) % 360)
+    return float(np.diff(np.concatenate([az, [az[0] + 360]])).max())
+
+
+def mask_boxes(masks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each mask's bounding box [N, 4] (x0, x1, y0, y1; pixel edges, the frames' convention)
+    and which of its sides [N, 4] bool lie inside the frame (a side on the border says only
+    that the object goes on beyond it). Empty masks get no free side."""
+    N, H, W = masks.shape
+    box, free = np.zeros((N, 4)), np.zeros((N, 4), bool)
+    for i, m in enumerate(masks):
+        cols, rows = np.flatnonzero(m.any(0)), np.flatnonzero(m.any(1))
+        if len(cols):
+            box[i] = cols[0], cols[-1] + 1, rows[0], rows[-1] + 1
+            free[i] = box[i, 0] > 0, box[i, 1] < W, box[i, 2] > 0, box[i, 3] < H
+    return box, free
+
+
+def _project_extent(X: np.ndarray, K: np.ndarray, Rc: np.ndarray, tc: np.ndarray, near: float) -> np.ndarray:
+    """The bounding boxes [N, 4] (x0, x1, y0, y1) of world points X [P, 3] in N cameras."""
+    Xc = np.einsum("nij,pj->npi", Rc, X) + tc[:, None]
+    z = np.maximum(Xc[..., 2], near)
+    u = K[:, 0, None] * Xc[..., 0] / z + K[:, 2, None]
+    v = K[:, 1, None] * Xc[..., 1] / z + K[:, 3, None]
+    return np.stack([u.min(1), u.max(1), v.min(1), v.max(1)], 1)
+
+
+_CORNERS = np.array([[i, j, k] for i in (-1, 1) for j in (-1, 1) for k in (-1, 1)], float)
+
+
+def fit_box(cams: dc.Camera, boxes: np.ndarray, free: np.ndarray, hull: np.ndarray, R: np.ndarray
+            ) -> tuple[np.ndarray, np.ndarray, float]:
+    """The box with axes R (columns, world) whose corners project onto the masks' bounding
+    ``boxes`` [N, 4] on their ``free`` sides (``mask_boxes``), from the ``hull``'s [V, 3]
+    bounding box: its world centre [3], half-sizes [3] along R's axes, and the RMS residual
+    in pixels. Least squares, robust to a few bad masks."""
+    from scipy.optimize import least_squares
+
+    K = cams.K.double().numpy()
+    Rc, tc = cams.R.double().numpy(), cams.t.double().numpy()
+    pc = hull @ R
+    lo, hi = pc.min(0), pc.max(0)
+    near = 1e-3 * float(np.linalg.norm(hi - lo))
+
+    def residuals(x):
+        return ((_project_extent(x[:3] + (_CORNERS * np.abs(x[3:])) @ R.T, K, Rc, tc, near) - boxes) * free).ravel()
+
+    fit = least_squares(residuals, np.concatenate([R @ ((lo + hi) / 2), (hi - lo) / 2]), loss="soft_l1",
+                        f_scale=0.01 * max(cams.size))
+    return fit.x[:3], np.abs(fit.x[3:]), float(np.sqrt(np.mean(fit.fun ** 2)))
+
+
+# A box fits the outlines this much better at its best heading than at the median one:
+# the object has axes (hand-held tables, chairs, cars: 0.06-0.19; a round table 0.81).
+BOX_AXES = 0.5
+
+
+def box_heading(cams: dc.Camera, boxes: np.ndarray, free: np.ndarray, hull: np.ndarray, R_up: np.ndarray
+                ) -> tuple[float, float]:
+    """The heading (radians, in [0, pi/2): a box looks the same turned by a quarter) about
+    ``R_up``'s y axis at which ``fit_box`` fits best, and how sharply: its RMS residual over
+    the median one of 12 headings 7.5 degrees apart (small: the object has axes; near 1: it
+    is round). Three halvings of the step around the best refine it to a degree."""
+    rms = lambda th: fit_box(cams, boxes, free, hull, R_up @ _yaw(th))[2]  # noqa: E731
+    step = math.pi / 24
+    tried = {k * step: rms(k * step) for k in range(12)}
+    typical = float(np.median(list(tried.values())))
+    best = min(tried, key=tried.get)
+    for _ in range(3):
+        step /= 2
+        for th in (best - step, best + step):
+            tried[th] = rms(th)
+        best = min(tried, key=tried.get)
+    return best % (math.pi / 2), tried[best] / max(typical, 1e-9)
+
+
+def _yaw(theta: float) -> np.ndarray:
+    return dc.so3_exp(torch.tensor([0.0, theta, 0.0], dtype=torch.float64)).numpy()
+
+
 def _normalisation(hull: np.ndarray, voxel: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, float]:
     """World centre [3] and scale of the hull [V, 3] normalised in the canonical axes R (columns)."""
     pc = hull @ R  # canonical-axis coordinates: R^T x per row
@@ -142,7 +244,12 @@ def _align(cfg, workdir: Path) -> dict:
     # Every hypothesis sees the same mean shape: mesh it once and ray cast the mesh (canonical
     # frame, each hypothesis' rays mapped into it) instead of sphere tracing the decoder 22
     # times (10.9 of the demo's 11.9 align seconds alone; the IoUs agree to the grid's facets).
-    caster = Raycaster(*decoder_mesh(prior, code, cfg.align.resolution))
+    verts, faces = decoder_mesh(prior, code, cfg.align.resolution)
+    caster = Raycaster(verts, faces)
+    gap = azimuth_gap(cams.centers.double().numpy(), up, hull.mean(0))
+    open_arc = gap > OPEN_ARC_DEG
+    if open_arc:
+        boxes, free = mask_boxes(masks if unsure is None else masks | unsure)
     sel = spread(cams.B, cfg.align.views)
     small = cams.to(dtype=torch.float64)[torch.tensor(sel)]
     small = small.scaled(cfg.align.image_side / max(small.size))
@@ -151,26 +258,42 @@ def _align(cfg, workdir: Path) -> dict:
     hyps = []
 
     def score(theta: float) -> dict:
-        R = R_up @ dc.so3_exp(torch.tensor([0.0, theta, 0.0], dtype=torch.float64)).numpy()
-        centre, scale = _normalisation(hull, voxel, R)
+        R = R_up @ _yaw(theta)
+        if open_arc:
+            centre, half, _ = fit_box(cams, boxes, free, hull, R)
+            scale = 1.03 * float(np.linalg.norm(half))
+        else:
+            centre, scale = _normalisation(hull, voxel, R)
         sil = mesh_silhouettes(caster, small, scale, R, centre)
         iou = dc.iou(sil if sure is None else sil & sure, m)
         hyps.append({"heading_deg": round(math.degrees(theta) % 360, 2), "heading_rad": theta, "R": R.tolist(),
                      "t": centre.tolist(), "scale": scale, "iou": iou})
         return hyps[-1]
 
-    step = 2 * math.pi / cfg.align.headings
-    best = max((score(k * step) for k in range(cfg.align.headings)), key=lambda h: h["iou"])
-    # Halve the step around the best a few times: the optimiser recovers little rotation, so a
-    # start 8 degrees off converged to a wrong shape (Chamfer x1000 23.5 against 1.16).
-    for _ in range(cfg.align.refine_rounds):
-        step /= 2
-        theta = best["heading_rad"]
-        best = max([best, score(theta - step), score(theta + step)], key=lambda h: h["iou"])
+    axes = box_heading(cams, boxes, free, hull, R_up) if open_arc else None
+    if axes is not None and axes[1] < BOX_AXES:
+        # The object's axes from the box that fits its outlines (within a degree on the
+        # hand-held tables, where the mean shape's IoU was flat to 0.03 over every heading and
+        # chose one 17 degrees off); the mean shape picks the quarter turn, optimize's probe
+        # the ties.
+        best = max((score(axes[0] + k * math.pi / 2) for k in range(4)), key=lambda h: h["iou"])
+    else:
+        step = 2 * math.pi / cfg.align.headings
+        best = max((score(k * step) for k in range(cfg.align.headings)), key=lambda h: h["iou"])
+        # Halve the step around the best a few times: the optimiser recovers little rotation, so a
+        # start 8 degrees off converged to a wrong shape (Chamfer x1000 23.5 against 1.16).
+        for _ in range(cfg.align.refine_rounds):
+            step /= 2
+            theta = best["heading_rad"]
+            best = max([best, score(theta - step), score(theta + step)], key=lambda h: h["iou"])
     write_init(workdir, code, Similarity(best["scale"], np.array(best["R"]), np.array(best["t"])),
                up=up.tolist(), hull_voxels=int(len(hull)), hull_voxel_size=voxel.tolist(), hypotheses=hyps,
-               best_heading_deg=best["heading_deg"], best_iou=best["iou"])
-    return {"best_iou": round(best["iou"], 4), "scale": round(best["scale"], 4), "heading_deg": best["heading_deg"]}
+               best_heading_deg=best["heading_deg"], best_iou=best["iou"], azimuth_gap_deg=round(gap, 1),
+               placement="box" if open_arc else "hull",
+               box_axes=None if axes is None else {"heading_deg": round(math.degrees(axes[0]), 2),
+                                                   "sharpness": round(axes[1], 3)})
+    return {"best_iou": round(best["iou"], 4), "scale": round(best["scale"], 4), "heading_deg": best["heading_deg"],
+            "placement": "box" if open_arc else "hull"}
 
 
 def run(cfg, workdir: Path, progress=None) -> StageResult:

@@ -97,7 +97,8 @@ def cached(workdir: Path, name: str, key: str, outputs: list[str], compute: Call
     """Skip when ``<name>.done.json`` holds ``key``, every path of ``outputs`` (relative to the
     work dir) exists and ``intact()`` (the stage's own check of its outputs) holds; else
     ``compute()`` (which writes the outputs and returns the summary; an entry ``warnings``,
-    a list of lines, is shown to the user) and record it with ``key``."""
+    a list of lines, is shown to the user; an entry ``earlier_seconds``, the time a resumed
+    stage spent before it was interrupted, is added to its seconds) and record it with ``key``."""
     workdir = Path(workdir)
     doc = _marker_doc(workdir, name)
     if doc is not None and doc.get("key") == key and all((workdir / o).exists() for o in outputs) \
@@ -106,6 +107,6 @@ def cached(workdir: Path, name: str, key: str, outputs: list[str], compute: Call
     workdir.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     summary = compute()
-    seconds = time.perf_counter() - t0
+    seconds = time.perf_counter() - t0 + float(summary.pop("earlier_seconds", 0.0))
     write_json(marker(workdir, name), {"key": key, **summary, "seconds": round(seconds, 2)})
     return StageResult(name, {**summary, "seconds": round(seconds, 2)}, True, seconds)

@@ -343,4 +343,4 @@ def fit(cfg, workdir: Path, key: str, progress=None) -> dict:
                  seconds=round(elapsed + time.perf_counter() - t0, 2), headings=headings, **extra)
     return {"method": "lin", "variant": lc.variant, "iters": cfg.optim.iters,
             "final_loss": rows[-1]["loss"] if rows else None, "used_depth": False, "mean_iou": None,
-            "warnings": notes, **heading_summary(headings)}
+            "warnings": notes, "earlier_seconds": round(elapsed, 2), **heading_summary(headings)}

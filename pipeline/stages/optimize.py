@@ -631,7 +631,7 @@ def _optimize(cfg, workdir: Path, key: str, progress) -> dict:
     write_result(workdir, code, Similarity.of(sim), **result)
     return {"iters": cfg.optim.iters, "final_loss": result["final_loss"], "mean_iou": result["mean_iou_all_views"],
             "used_depth": prob.use_depth, "photo_weight": prob.w_photo, "warnings": notes,
-            **heading_summary(headings)}
+            "earlier_seconds": round(elapsed, 2), **heading_summary(headings)}  # elapsed: before a resume
 
 
 def run(cfg, workdir: Path, progress=None) -> StageResult:
