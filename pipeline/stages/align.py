@@ -13,10 +13,10 @@
   scale 1.39 against 1.00). There the box that best projects onto the masks' bounding boxes
   in every view (``fit_box``: least squares in pixels, centre and half-sizes free) places each
   hypothesis instead, centred on the box and scaled to its half-diagonal with the same 1.03
-  (nine hand-held scenes: scale 0.95-0.99, centre within 0.02-0.06 of the truth, 0.14 for a
-  round table); and where such a box fits sharply better at one heading than at others
-  (``box_heading``, the object has axes) that heading's four quarter turns are the only
-  hypotheses;
+  (nine hand-held scenes: scale 0.95-1.00, centre within 0.01-0.08 of the truth, 0.12 for a
+  round table; docs/reconstruction.md, "Open arcs"); and where such a box fits sharply
+  better at one heading than at others (``box_heading``: the object has axes), that
+  heading's four quarter turns are the only hypotheses;
 - up: the direction perpendicular to the cameras' image x axes (cameras are held level),
   signed by their mean up;
 - heading: ``cfg.align.headings`` rotations about up, each scored by the silhouette IoU of
