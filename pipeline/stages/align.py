@@ -134,7 +134,9 @@ def mask_boxes(masks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _project_extent(X: np.ndarray, K: np.ndarray, Rc: np.ndarray, tc: np.ndarray, near: float) -> np.ndarray:
-    """The bounding boxes [N, 4] (x0, x1, y0, y1) of world points X [P, 3] in N cameras."""
+    """The bounding boxes [N, 4] (x0, x1, y0, y1) of world points X [P, 3] in N cameras.
+    ``dc.Camera.project`` in numpy, for the least-squares loop, with z held at ``near`` or
+    beyond so that a corner behind a camera cannot flip to the other side of its image."""
     Xc = np.einsum("nij,pj->npi", Rc, X) + tc[:, None]
     z = np.maximum(Xc[..., 2], near)
     u = K[:, 0, None] * Xc[..., 0] / z + K[:, 2, None]
@@ -248,6 +250,7 @@ def _align(cfg, workdir: Path) -> dict:
     caster = Raycaster(verts, faces)
     gap = azimuth_gap(cams.centers.double().numpy(), up, hull.mean(0))
     open_arc = gap > OPEN_ARC_DEG
+    placement = "box" if open_arc else "hull"
     if open_arc:
         boxes, free = mask_boxes(masks if unsure is None else masks | unsure)
     sel = spread(cams.B, cfg.align.views)
@@ -289,11 +292,11 @@ def _align(cfg, workdir: Path) -> dict:
     write_init(workdir, code, Similarity(best["scale"], np.array(best["R"]), np.array(best["t"])),
                up=up.tolist(), hull_voxels=int(len(hull)), hull_voxel_size=voxel.tolist(), hypotheses=hyps,
                best_heading_deg=best["heading_deg"], best_iou=best["iou"], azimuth_gap_deg=round(gap, 1),
-               placement="box" if open_arc else "hull",
+               placement=placement,
                box_axes=None if axes is None else {"heading_deg": round(math.degrees(axes[0]), 2),
                                                    "sharpness": round(axes[1], 3)})
     return {"best_iou": round(best["iou"], 4), "scale": round(best["scale"], 4), "heading_deg": best["heading_deg"],
-            "placement": "box" if open_arc else "hull"}
+            "placement": placement}
 
 
 def run(cfg, workdir: Path, progress=None) -> StageResult:
