@@ -201,17 +201,17 @@ def _sweep(field, s, R, t):
 def test_the_box_that_fits_the_outlines_best_gives_the_objects_axes():
     """A table turned by 37 degrees (off the 7.5-degree grid): the box heading is 37 modulo a
     quarter turn, and sharp; a ball has no axes: no heading is much better than another."""
-    from pipeline.stages.align import BOX_AXES, box_heading, mask_boxes
+    from pipeline.stages.align import BOX_AXES, solid_heading, outline_support
 
     t = np.array([0.2, 0.5, -0.3])
     world, masks = _sweep(_table(), 1.3, Rotation.from_euler("y", 37, degrees=True).as_matrix(), t)
     hull, _ = visual_hull(world, masks, 48)
-    heading, sharpness = box_heading(world, *mask_boxes(masks), hull, np.eye(3))
+    heading, sharpness, _ = solid_heading(world, *outline_support(masks), hull, np.eye(3))
     assert abs(math.degrees(heading) - 37) < 1.0, math.degrees(heading)
     assert sharpness < 0.5 * BOX_AXES, sharpness
     world, masks = _sweep(A.Sphere(0.8), 1.3, np.eye(3), t)
     hull, _ = visual_hull(world, masks, 48)
-    assert box_heading(world, *mask_boxes(masks), hull, np.eye(3))[1] > 0.8
+    assert solid_heading(world, *outline_support(masks), hull, np.eye(3))[1] > 0.8
 
 
 def test_the_box_of_the_outlines_places_what_the_open_arc_hull_gets_wrong():
@@ -219,7 +219,7 @@ def test_the_box_of_the_outlines_places_what_the_open_arc_hull_gets_wrong():
     close behind, above or below it, so its normalisation overstates the scale and moves the
     centre; the box fitted to the masks' bounding boxes gives both (the table is normalised,
     so the box's half-diagonal times 1.03 is the similarity's scale)."""
-    from pipeline.stages.align import fit_box, mask_boxes
+    from pipeline.stages.align import fit_solid, outline_support
 
     s, R, t = 1.3, Rotation.from_euler("y", 30, degrees=True).as_matrix(), np.array([0.2, 0.5, -0.3])
     world, masks = _sweep(_table(), s, R, t)
@@ -227,11 +227,100 @@ def test_the_box_of_the_outlines_places_what_the_open_arc_hull_gets_wrong():
     c0, s0 = _normalisation(hull, voxel, R)
     # The open hull: 13% too big, 0.28 off (mostly below and behind the table).
     assert s0 > 1.1 * s and np.linalg.norm(c0 - t) > 0.1 * s, (s0, c0)
-    boxes, free = mask_boxes(masks)
+    support, free = outline_support(masks)
     assert 0 < (~free).any(1).sum() < len(free)  # a few views cut the table at the frame's border
-    c, half, rms = fit_box(world, boxes, free, hull, R)
+    c, scale, rms = fit_solid(world, support, free, hull, R)
     # The legs stand 0.08 in from the top's corners, so the box's lower corners overhang the
     # outlines and it comes out a little low (0.42 against 0.455 half-height).
-    assert np.allclose(half / (s * np.array([0.8, 0.35, 0.43])), 1, atol=0.1), half
     assert np.linalg.norm(c - t) < 0.04 * s, c  # 0.025 (the hull: 0.21)
-    assert abs(1.03 * np.linalg.norm(half) / s - 1) < 0.03 and rms < 2.0, (half, rms)
+    assert abs(scale / s - 1) < 0.03 and rms < 2.0, (scale, rms)
+
+
+def test_outline_support_is_the_extent_along_each_direction_and_knows_the_border():
+    from pipeline.stages.align import outline_support
+
+    m = np.zeros((2, 10, 12), bool)
+    m[0, 2:5, 3:9] = True  # rows 2-4, columns 3-8: pixel edges x 3..9, y 2..5
+    m[1, 4:10, 0:2] = True  # on the left and bottom borders
+    support, free = outline_support(m)
+    r = math.sqrt(0.5)
+    want = [9, r * (9 + 5), 5, r * (-3 + 5), -3, r * (-3 - 2), -2, r * (9 - 2)]
+    assert np.allclose(support[0], want), support[0]
+    assert free[0].all()
+    # Right and top are inside the frame; left, bottom and every diagonal touching them are not.
+    assert free[1].tolist() == [True, False, False, False, False, False, True, True]
+
+
+def _pedestal_table(foot: str = "disc"):
+    """A round pedestal table as a mesh, normalised as DeepSDF's shapes are: a disc top 0.06
+    thick, a column, and a foot half the top's width: a disc, or a cross of two bars along x
+    and z."""
+    import trimesh
+
+    parts = [trimesh.creation.cylinder(r, h, sections=64) for r, h in ((0.75, 0.06), (0.05, 1.1), (0.38, 0.05))]
+    for part, y in zip(parts, (0.55, 0.0, -0.55)):
+        part.apply_transform(trimesh.transformations.rotation_matrix(-math.pi / 2, [1, 0, 0]))
+        part.apply_translation([0, y, 0])
+    if foot == "cross":
+        parts[2] = trimesh.util.concatenate([trimesh.creation.box(e) for e in ((0.8, 0.05, 0.08), (0.08, 0.05, 0.8))])
+        parts[2].apply_translation([0, -0.55, 0])
+    mesh = trimesh.util.concatenate(parts)
+    v = mesh.vertices - (mesh.vertices.min(0) + mesh.vertices.max(0)) / 2
+    return v / (1.03 * np.linalg.norm(v, axis=1).max()), mesh.faces
+
+
+def test_a_round_solid_places_a_pedestal_table_that_a_box_puts_too_high():
+    """A round table with a narrow foot: no box heading fits much better than another, and
+    the box sits 0.22 of the size too high (its bottom corners, as wide as the top, would
+    reach lower in every elevated view than the foot does, so it rises); the round solid,
+    whose foot is free and seen along the diagonals, places it within 0.015."""
+    from pipeline.stages.align import BOX_AXES, fit_solid, outline_support, solid_heading
+
+    s, R, t = 1.3, Rotation.from_euler("y", 20, degrees=True).as_matrix(), np.array([0.2, 0.5, -0.3])
+    world, masks = _mesh_sweep(*_pedestal_table(), s, R, t)
+    hull, _ = visual_hull(world, masks, 48)
+    support, free = outline_support(masks)
+    heading, sharpness, _ = solid_heading(world, support, free, hull, np.eye(3))
+    assert sharpness > BOX_AXES, sharpness
+    R0 = Rotation.from_euler("y", heading).as_matrix()
+    c_box, s_box, rms_box = fit_solid(world, support, free, hull, R0, "box")
+    c, scale, rms = fit_solid(world, support, free, hull, R0, "round")
+    assert np.linalg.norm(c_box - t) > 0.08 * s, c_box
+    assert np.linalg.norm(c - t) < 0.03 * s, c
+    assert abs(scale / s - 1) < 0.03, scale
+    assert rms < 0.5 * rms_box, (rms, rms_box)
+    # A square foot fits a disc worse than a round one does: the round solid is chosen.
+    assert fit_solid(world, support, free, hull, R0, "pedestal")[2] > 1.5 * rms
+
+
+def _mesh_sweep(verts, faces, s, R, t):
+    """``_sweep``'s cameras and the masks [15, 120, 160] of a canonical mesh placed by x_w = s R x_c + t."""
+    from pipeline.stages.lin import Raycaster
+    from pipeline.stages.views import mesh_silhouettes
+
+    az, el = np.radians(np.linspace(-70, 70, 15)), math.radians(32)
+    eyes = t + 3.2 * np.stack([np.cos(el) * np.sin(az), np.full_like(az, math.sin(el)), np.cos(el) * np.cos(az)], 1)
+    world = dc.Camera.look_at(eyes, t.tolist(), [0, 1, 0], (140.0, 140.0, 80.0, 60.0), (120, 160), dtype=torch.float64)
+    masks = mesh_silhouettes(Raycaster(verts, faces), world, s, R, t)
+    assert masks.any((1, 2)).all()
+    return world, masks
+
+
+def test_a_pedestals_square_foot_gives_the_heading_its_round_top_lacks():
+    """The round table on a cross of two bars, turned by 20 degrees: the round solid fits its
+    outlines nearly alike at every heading, the pedestal (a round top on a square foot) best
+    where its square is the cross's hull, 45 degrees from the bars (65), and better than the
+    round solid does."""
+    from pipeline.stages.align import fit_solid, outline_support, solid_heading
+
+    s, R, t = 1.3, Rotation.from_euler("y", 20, degrees=True).as_matrix(), np.array([0.2, 0.5, -0.3])
+    world, masks = _mesh_sweep(*_pedestal_table("cross"), s, R, t)
+    hull, _ = visual_hull(world, masks, 48)
+    support, free = outline_support(masks)
+    heading, sharpness, rms = solid_heading(world, support, free, hull, np.eye(3), "pedestal")
+    assert abs(math.degrees(heading) - 65) < 2.0, math.degrees(heading)
+    assert sharpness < 0.6, sharpness
+    R0 = Rotation.from_euler("y", heading).as_matrix()
+    c, scale, _ = fit_solid(world, support, free, hull, R0, "pedestal")
+    assert np.linalg.norm(c - t) < 0.03 * s and abs(scale / s - 1) < 0.03, (c, scale)
+    assert rms < 0.7 * fit_solid(world, support, free, hull, R0, "round")[2]

@@ -10,13 +10,14 @@
 - on an open arc (the cameras' directions leave a gap wider than ``OPEN_ARC_DEG`` about up,
   as a phone's sweep does) the hull is open behind the object and above and below it: views
   from one side at one elevation cannot carve there (a table 0.74 tall came out 1.85, its
-  scale 1.39 against 1.00). There the box that best projects onto the masks' bounding boxes
-  in every view (``fit_box``: least squares in pixels, centre and half-sizes free) places each
-  hypothesis instead, centred on the box and scaled to its half-diagonal with the same 1.03
-  (nine hand-held scenes: scale 0.95-1.00, centre within 0.01-0.08 of the truth, 0.12 for a
-  round table; docs/reconstruction.md, "Open arcs"); and where such a box fits sharply
-  better at one heading than at others (``box_heading``: the object has axes), that
-  heading's four quarter turns are the only hypotheses;
+  scale 1.39 against 1.00). There a solid fitted to the masks' outlines places each
+  hypothesis instead (``fit_solid``: least squares in pixels on the outlines' extents along
+  eight image directions), normalised as DeepSDF normalises a shape. Where a box fits
+  sharply better at one heading than at others (``solid_heading``: the object has axes), the
+  box places it and that heading's four quarter turns are the only hypotheses (twelve
+  hand-held scenes: scale 0.95-1.00, centre within 0.01-0.08 of the truth); where none does,
+  a round solid with a free foot places it (three round pedestal tables: centre 0.12-0.18
+  off with a box, 0.01-0.05 with the round solid; docs/reconstruction.md, "Open arcs");
 - up: the direction perpendicular to the cameras' image x axes (cameras are held level),
   signed by their mean up;
 - heading: ``cfg.align.headings`` rotations about up, each scored by the silhouette IoU of
@@ -119,40 +120,81 @@ def azimuth_gap(centers: np.ndarray, up: np.ndarray, centre: np.ndarray) -> floa
     return float(np.diff(np.concatenate([az, [az[0] + 360]])).max())
 
 
-def mask_boxes(masks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Each mask's bounding box [N, 4] (x0, x1, y0, y1; pixel edges, the frames' convention)
-    and which of its sides [N, 4] bool lie inside the frame (a side on the border says only
-    that the object goes on beyond it). Empty masks get no free side."""
+# The directions (image x right, y down) along which a solid's outline is matched to a
+# mask's: a bounding box's four sides and its four diagonals. The diagonals see what a box
+# cannot: a pedestal's foot narrower than its top, a round top that a box's corners overhang.
+_DIRECTIONS = np.array([[math.cos(a), math.sin(a)] for a in np.arange(8) * math.pi / 4])
+
+
+def outline_support(masks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each mask's [N, H, W] support [N, 8] along ``_DIRECTIONS``: the largest d.p over the
+    corners p (pixel edges, the frames' convention) of its pixels; and which of them [N, 8]
+    bool are free, their extreme inside the frame along d's axes (one on the border says only
+    that the object goes on beyond it). Empty masks get no free direction."""
     N, H, W = masks.shape
-    box, free = np.zeros((N, 4)), np.zeros((N, 4), bool)
+    support, free = np.zeros((N, 8)), np.zeros((N, 8), bool)
+    offset = (_DIRECTIONS > 1e-9).astype(float)  # the pixel corner furthest along each d
+    along = np.abs(_DIRECTIONS) > 1e-9
     for i, m in enumerate(masks):
-        cols, rows = np.flatnonzero(m.any(0)), np.flatnonzero(m.any(1))
-        if len(cols):
-            box[i] = cols[0], cols[-1] + 1, rows[0], rows[-1] + 1
-            free[i] = box[i, 0] > 0, box[i, 1] < W, box[i, 2] > 0, box[i, 3] < H
-    return box, free
+        ys, xs = np.nonzero(m)
+        if not len(xs):
+            continue
+        corners = np.stack([xs, ys], 1)[:, None, :] + offset  # [P, 8, 2]
+        reach = (corners * _DIRECTIONS).sum(-1)
+        k = reach.argmax(0)
+        p = corners[k, np.arange(8)]
+        support[i] = reach[k, np.arange(8)]
+        inside = (p > 0) & (p < [W, H])
+        free[i] = (inside | ~along).all(1)
+    return support, free
 
 
-def _project_extent(X: np.ndarray, K: np.ndarray, Rc: np.ndarray, tc: np.ndarray, near: float) -> np.ndarray:
-    """The bounding boxes [N, 4] (x0, x1, y0, y1) of world points X [P, 3] in N cameras.
+def _project_support(X: np.ndarray, K: np.ndarray, Rc: np.ndarray, tc: np.ndarray, near: float) -> np.ndarray:
+    """The support [N, 8] along ``_DIRECTIONS`` of world points X [P, 3] in N cameras.
     ``dc.Camera.project`` in numpy, for the least-squares loop, with z held at ``near`` or
     beyond so that a corner behind a camera cannot flip to the other side of its image."""
     Xc = np.einsum("nij,pj->npi", Rc, X) + tc[:, None]
     z = np.maximum(Xc[..., 2], near)
     u = K[:, 0, None] * Xc[..., 0] / z + K[:, 2, None]
     v = K[:, 1, None] * Xc[..., 1] / z + K[:, 3, None]
-    return np.stack([u.min(1), u.max(1), v.min(1), v.max(1)], 1)
+    return (np.stack([u, v], -1) @ _DIRECTIONS.T).max(1)
 
 
-_CORNERS = np.array([[i, j, k] for i in (-1, 1) for j in (-1, 1) for k in (-1, 1)], float)
+# The solids an outline is fitted with: the cross-sections of their top and of their foot
+# (unit half-sizes, canonical x and z), and whether the foot's half-sizes are free and all
+# eight directions matched. A box keeps its foot as wide as its top and is matched on the
+# four sides only, the masks' bounding boxes (a free foot let a chair's box drift 0.23 of its
+# size off). A round solid (16-gons, within 2% of their ellipses) has a free foot, seen on the
+# diagonals, since a pedestal table's is narrower than its top; a pedestal's round top stands
+# on a square foot, the hull of a foot of four arms, which gives the heading a round top
+# cannot.
+_SQUARE = np.array([[i, j] for i in (-1, 1) for j in (-1, 1)], float)
+_CIRCLE = np.stack([np.cos(np.arange(16) * math.pi / 8), np.sin(np.arange(16) * math.pi / 8)], 1)
+SOLIDS = {"box": (_SQUARE, _SQUARE, False), "round": (_CIRCLE, _CIRCLE, True), "pedestal": (_CIRCLE, _SQUARE, True)}
+_SIDES = np.abs(_DIRECTIONS).min(1) < 1e-9
 
 
-def fit_box(cams: dc.Camera, boxes: np.ndarray, free: np.ndarray, hull: np.ndarray, R: np.ndarray
-            ) -> tuple[np.ndarray, np.ndarray, float]:
-    """The box with axes R (columns, world) whose corners project onto the masks' bounding
-    ``boxes`` [N, 4] on their ``free`` sides (``mask_boxes``), from the ``hull``'s [V, 3]
-    bounding box: its world centre [3], half-sizes [3] along R's axes, and the RMS residual
-    in pixels. Least squares, robust to a few bad masks."""
+def _solid_points(x: np.ndarray, R: np.ndarray, solid: str) -> np.ndarray:
+    """World points [P, 3] of ``SOLIDS[solid]`` with axes R (columns): x = reference point
+    [3], the heights of its top and of its foot above and below it, and the half-sizes
+    (canonical x, z) of its top and of its foot."""
+    top_ring, foot_ring, _ = SOLIDS[solid]
+    top, foot = abs(x[3]), abs(x[4])
+    rt, rf = np.abs(x[5:7]), np.abs(x[7:9])
+    local = np.concatenate([np.stack([top_ring[:, 0] * rt[0], np.full(len(top_ring), top), top_ring[:, 1] * rt[1]], 1),
+                            np.stack([foot_ring[:, 0] * rf[0], np.full(len(foot_ring), -foot), foot_ring[:, 1] * rf[1]],
+                                     1)])
+    return x[:3] + local @ R.T
+
+
+def fit_solid(cams: dc.Camera, support: np.ndarray, free: np.ndarray, hull: np.ndarray, R: np.ndarray,
+              solid: str = "box") -> tuple[np.ndarray, float, float]:
+    """The ``SOLIDS[solid]`` with axes R (columns, world) whose outline matches the masks'
+    ``support`` [N, 8] on their ``free`` directions (``outline_support``), from the ``hull``'s
+    [V, 3] bounding box. Least squares in pixels, robust to a few bad masks. Returns the
+    solid normalised as DeepSDF normalises a shape in R's axes: its bounding box's world
+    centre [3] and 1.03 x its radius about that centre (the similarity's scale); and the RMS
+    residual in pixels."""
     from scipy.optimize import least_squares
 
     K = cams.K.double().numpy()
@@ -160,13 +202,20 @@ def fit_box(cams: dc.Camera, boxes: np.ndarray, free: np.ndarray, hull: np.ndarr
     pc = hull @ R
     lo, hi = pc.min(0), pc.max(0)
     near = 1e-3 * float(np.linalg.norm(hi - lo))
+    half = (hi - lo) / 2
+    foot = SOLIDS[solid][2]
+    used = free if foot else free & _SIDES
+    full = (lambda x: x) if foot else (lambda x: np.concatenate([x, x[5:7]]))  # noqa: E731
 
     def residuals(x):
-        return ((_project_extent(x[:3] + (_CORNERS * np.abs(x[3:])) @ R.T, K, Rc, tc, near) - boxes) * free).ravel()
+        return ((_project_support(_solid_points(full(x), R, solid), K, Rc, tc, near) - support) * used).ravel()
 
-    fit = least_squares(residuals, np.concatenate([R @ ((lo + hi) / 2), (hi - lo) / 2]), loss="soft_l1",
-                        f_scale=0.01 * max(cams.size))
-    return fit.x[:3], np.abs(fit.x[3:]), float(np.sqrt(np.mean(fit.fun ** 2)))
+    x0 = np.concatenate([R @ ((lo + hi) / 2), half[[1, 1, 0, 2, 0, 2]]])[:9 if foot else 7]
+    fit = least_squares(residuals, x0, loss="soft_l1", f_scale=0.01 * max(cams.size))
+    local = (_solid_points(full(fit.x), R, solid) - fit.x[:3]) @ R
+    mid = (local.min(0) + local.max(0)) / 2
+    radius = float(np.linalg.norm(local - mid, axis=1).max())
+    return fit.x[:3] + R @ mid, 1.03 * radius, float(np.sqrt(np.mean(fit.fun[used.ravel()] ** 2)))
 
 
 # A box fits the outlines this much better at its best heading than at the median one:
@@ -174,13 +223,14 @@ def fit_box(cams: dc.Camera, boxes: np.ndarray, free: np.ndarray, hull: np.ndarr
 BOX_AXES = 0.5
 
 
-def box_heading(cams: dc.Camera, boxes: np.ndarray, free: np.ndarray, hull: np.ndarray, R_up: np.ndarray
-                ) -> tuple[float, float]:
-    """The heading (radians, in [0, pi/2): a box looks the same turned by a quarter) about
-    ``R_up``'s y axis at which ``fit_box`` fits best, and how sharply: its RMS residual over
-    the median one of 12 headings 7.5 degrees apart (small: the object has axes; near 1: it
-    is round). Three halvings of the step around the best refine it to a degree."""
-    rms = lambda th: fit_box(cams, boxes, free, hull, R_up @ _yaw(th))[2]  # noqa: E731
+def solid_heading(cams: dc.Camera, support: np.ndarray, free: np.ndarray, hull: np.ndarray, R_up: np.ndarray,
+                  solid: str = "box") -> tuple[float, float, float]:
+    """The heading (radians, in [0, pi/2): a square looks the same turned by a quarter) about
+    ``R_up``'s y axis at which ``fit_solid``'s ``solid`` fits best; how sharply: its RMS
+    residual over the median one of 12 headings 7.5 degrees apart (small: the object has
+    axes; near 1: it is round); and that RMS in pixels. Three halvings of the step around the
+    best refine it to a degree."""
+    rms = lambda th: fit_solid(cams, support, free, hull, R_up @ _yaw(th), solid)[2]  # noqa: E731
     step = math.pi / 24
     tried = {k * step: rms(k * step) for k in range(12)}
     typical = float(np.median(list(tried.values())))
@@ -190,7 +240,7 @@ def box_heading(cams: dc.Camera, boxes: np.ndarray, free: np.ndarray, hull: np.n
         for th in (best - step, best + step):
             tried[th] = rms(th)
         best = min(tried, key=tried.get)
-    return best % (math.pi / 2), tried[best] / max(typical, 1e-9)
+    return best % (math.pi / 2), tried[best] / max(typical, 1e-9), tried[best]
 
 
 def _yaw(theta: float) -> np.ndarray:
@@ -250,9 +300,20 @@ def _align(cfg, workdir: Path) -> dict:
     caster = Raycaster(verts, faces)
     gap = azimuth_gap(cams.centers.double().numpy(), up, hull.mean(0))
     open_arc = gap > OPEN_ARC_DEG
-    placement = "box" if open_arc else "hull"
+    placement, axes, solids = "hull", None, None
     if open_arc:
-        boxes, free = mask_boxes(masks if unsure is None else masks | unsure)
+        support, free = outline_support(masks if unsure is None else masks | unsure)
+        axes = solid_heading(cams, support, free, hull, R_up)
+        placement, heading = "box", axes[0]
+        if axes[1] >= BOX_AXES:
+            # An object without axes, a round pedestal table, leaves a box's corners
+            # overhanging its outline in every view, and the box came out 0.12-0.18 of the
+            # table's size too high; a round solid places it, on a square foot where that
+            # fits better (a foot of four arms: its heading, which the round top lacks).
+            heading, _, foot_rms = solid_heading(cams, support, free, hull, R_up, "pedestal")
+            round_rms = fit_solid(cams, support, free, hull, R_up @ _yaw(heading), "round")[2]
+            solids = {"pedestal": foot_rms, "round": round_rms}
+            placement = min(solids, key=solids.get)
     sel = spread(cams.B, cfg.align.views)
     small = cams.to(dtype=torch.float64)[torch.tensor(sel)]
     small = small.scaled(cfg.align.image_side / max(small.size))
@@ -263,8 +324,7 @@ def _align(cfg, workdir: Path) -> dict:
     def score(theta: float) -> dict:
         R = R_up @ _yaw(theta)
         if open_arc:
-            centre, half, _ = fit_box(cams, boxes, free, hull, R)
-            scale = 1.03 * float(np.linalg.norm(half))
+            centre, scale, _ = fit_solid(cams, support, free, hull, R, placement)
         else:
             centre, scale = _normalisation(hull, voxel, R)
         sil = mesh_silhouettes(caster, small, scale, R, centre)
@@ -273,13 +333,14 @@ def _align(cfg, workdir: Path) -> dict:
                      "t": centre.tolist(), "scale": scale, "iou": iou})
         return hyps[-1]
 
-    axes = box_heading(cams, boxes, free, hull, R_up) if open_arc else None
-    if axes is not None and axes[1] < BOX_AXES:
-        # The object's axes from the box that fits its outlines (within a degree on the
-        # hand-held tables, where the mean shape's IoU was flat to 0.03 over every heading and
-        # chose one 17 degrees off); the mean shape picks the quarter turn, optimize's probe
-        # the ties.
-        best = max((score(axes[0] + k * math.pi / 2) for k in range(4)), key=lambda h: h["iou"])
+    if placement in ("box", "pedestal"):
+        # The object's axes from the solid that fits its outlines (the box: within a degree on
+        # the hand-held tables, where the mean shape's IoU was flat to 0.03 over every heading
+        # and chose one 17 degrees off); the mean shape picks among the turns that look the
+        # same, optimize's probe the ties. A pedestal's foot is square, but its four arms
+        # may run along the shape's axes or across them: eighth turns.
+        turns = 4 if placement == "box" else 8
+        best = max((score(heading + k * 2 * math.pi / turns) for k in range(turns)), key=lambda h: h["iou"])
     else:
         step = 2 * math.pi / cfg.align.headings
         best = max((score(k * step) for k in range(cfg.align.headings)), key=lambda h: h["iou"])
@@ -294,7 +355,9 @@ def _align(cfg, workdir: Path) -> dict:
                best_heading_deg=best["heading_deg"], best_iou=best["iou"], azimuth_gap_deg=round(gap, 1),
                placement=placement,
                box_axes=None if axes is None else {"heading_deg": round(math.degrees(axes[0]), 2),
-                                                   "sharpness": round(axes[1], 3)})
+                                                   "sharpness": round(axes[1], 3)},
+               solids_rms_px=None if solids is None else {k: round(v, 3) for k, v in solids.items()},
+               solid_heading_deg=None if axes is None else round(math.degrees(heading), 2))
     return {"best_iou": round(best["iou"], 4), "scale": round(best["scale"], 4), "heading_deg": best["heading_deg"],
             "placement": placement}
 
