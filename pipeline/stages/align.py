@@ -309,11 +309,15 @@ def _align(cfg, workdir: Path) -> dict:
             # An object without axes, a round pedestal table, leaves a box's corners
             # overhanging its outline in every view, and the box came out 0.12-0.18 of the
             # table's size too high; a round solid places it, on a square foot where that
-            # fits better (a foot of four arms: its heading, which the round top lacks).
-            heading, _, foot_rms = solid_heading(cams, support, free, hull, R_up, "pedestal")
-            round_rms = fit_solid(cams, support, free, hull, R_up @ _yaw(heading), "round")[2]
-            solids = {"pedestal": foot_rms, "round": round_rms}
+            # fits better (a foot of four arms: its heading, which the round top lacks). Only
+            # where it fits the eight directions better than the box fits its four sides
+            # (round tables: 1.5-2.9 px against 7.9-9.6; the demo's chair from estimated
+            # masks, not sharp either: 11.5 against 7.3).
+            foot, _, foot_rms = solid_heading(cams, support, free, hull, R_up, "pedestal")
+            round_rms = fit_solid(cams, support, free, hull, R_up @ _yaw(foot), "round")[2]
+            solids = {"box": axes[2], "pedestal": foot_rms, "round": round_rms}
             placement = min(solids, key=solids.get)
+            heading = foot if placement == "pedestal" else heading
     sel = spread(cams.B, cfg.align.views)
     small = cams.to(dtype=torch.float64)[torch.tensor(sel)]
     small = small.scaled(cfg.align.image_side / max(small.size))
@@ -333,7 +337,7 @@ def _align(cfg, workdir: Path) -> dict:
                      "t": centre.tolist(), "scale": scale, "iou": iou})
         return hyps[-1]
 
-    if placement in ("box", "pedestal"):
+    if placement == "pedestal" or placement == "box" and axes[1] < BOX_AXES:
         # The object's axes from the solid that fits its outlines (the box: within a degree on
         # the hand-held tables, where the mean shape's IoU was flat to 0.03 over every heading
         # and chose one 17 degrees off); the mean shape picks among the turns that look the
