@@ -179,11 +179,11 @@ def _solid_points(x: np.ndarray, R: np.ndarray, solid: str) -> np.ndarray:
     [3], the heights of its top and of its foot above and below it, and the half-sizes
     (canonical x, z) of its top and of its foot."""
     top_ring, foot_ring, _ = SOLIDS[solid]
-    top, foot = abs(x[3]), abs(x[4])
-    rt, rf = np.abs(x[5:7]), np.abs(x[7:9])
-    local = np.concatenate([np.stack([top_ring[:, 0] * rt[0], np.full(len(top_ring), top), top_ring[:, 1] * rt[1]], 1),
-                            np.stack([foot_ring[:, 0] * rf[0], np.full(len(foot_ring), -foot), foot_ring[:, 1] * rf[1]],
-                                     1)])
+
+    def layer(ring, y, half):
+        return np.stack([ring[:, 0] * half[0], np.full(len(ring), y), ring[:, 1] * half[1]], 1)
+
+    local = np.concatenate([layer(top_ring, abs(x[3]), np.abs(x[5:7])), layer(foot_ring, -abs(x[4]), np.abs(x[7:9]))])
     return x[:3] + local @ R.T
 
 
@@ -219,7 +219,8 @@ def fit_solid(cams: dc.Camera, support: np.ndarray, free: np.ndarray, hull: np.n
 
 
 # A box fits the outlines this much better at its best heading than at the median one:
-# the object has axes (hand-held tables, chairs, cars: 0.06-0.19; a round table 0.81).
+# the object has axes (hand-held tables, chairs and cars: 0.06-0.21 from true masks, up to
+# 0.48 from estimated ones; round tables 0.81-0.97).
 BOX_AXES = 0.5
 
 
