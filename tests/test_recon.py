@@ -122,6 +122,32 @@ def test_alignment_finds_the_object(scene, tmp_path):
     assert abs(init["scale"] / gt["scale"] - 1) < 0.25
 
 
+def test_alignment_places_a_round_pedestal_table_on_a_sweep(scene, tmp_path):
+    """A round table on a cross foot, turned 20 degrees and seen from the hand-held sweep
+    (140 degrees, given cameras): the box finds no sharp heading, the pedestal fits the
+    outlines best, its eight turns are the hypotheses, and the start is placed within a few
+    percent (a box sat 0.22 of the size too high on such a table: tests/test_align.py)."""
+    import trimesh
+    from test_align import _pedestal_table
+
+    _, prior = scene
+    mesh, src, work = tmp_path / "pedestal.ply", tmp_path / "scene", tmp_path / "w"
+    trimesh.Trimesh(*_pedestal_table("cross")).export(mesh)
+    r = subprocess.run([str(BIN / "dist-sim"), "scene=handheld", f"out={src}", f"shape.mesh={mesh}", "shape.category=table",
+                        "scene.cameras=given", "scene.trajectory.frames=8", "scene.intrinsics.width=160",
+                        "scene.intrinsics.height=120", "scene.intrinsics.fx=140.0", "scene.placement.yaw_deg=20"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-2000:]
+    for st in ("ingest", "poses", "observe", "align"):
+        assert _cli(src, f"prior_dir={prior}", f"workdir={work}", f"only={st}", *FAST).returncode == 0
+    init = json.loads((work / "init.json").read_text())
+    gt = json.loads((src / "gt" / "sim3.json").read_text())
+    assert init["placement"] == "pedestal", (init["box_axes"], init["solids_rms_px"])
+    assert len(init["hypotheses"]) == 8
+    assert np.linalg.norm(np.array(init["sim3"]["t"]) - np.array(gt["t"])) < 0.05 * gt["scale"], init["sim3"]
+    assert abs(init["sim3"]["scale"] / gt["scale"] - 1) < 0.05, init["sim3"]
+
+
 def _expect_error(args, needle):
     r = _cli(*args)
     assert r.returncode == 2, (r.returncode, r.stderr[-1500:])
