@@ -184,14 +184,20 @@ def test_azimuth_gap_tells_an_orbit_from_a_sweep():
     assert abs(azimuth_gap(ring(np.radians(np.linspace(-70, 70, 15))) @ Q.T, Q @ up, centre) - 220) < 1e-6
 
 
+def _sweep_cameras(t, distance: float) -> dc.Camera:
+    """15 cameras [120 x 160] on a phone-like sweep of 140 degrees at 32 degrees elevation, at
+    ``distance`` from ``t``, looking at it."""
+    az, el = np.radians(np.linspace(-70, 70, 15)), math.radians(32)
+    eyes = t + distance * np.stack([np.cos(el) * np.sin(az), np.full_like(az, math.sin(el)), np.cos(el) * np.cos(az)], 1)
+    return dc.Camera.look_at(eyes, t.tolist(), [0, 1, 0], (140.0, 140.0, 80.0, 60.0), (120, 160), dtype=torch.float64)
+
+
 def _sweep(field, s, R, t):
-    """Cameras on a phone-like sweep of 140 degrees at 32 degrees elevation around ``t``, and
-    their closed-form masks [15, 120, 160] of ``field`` placed by x_w = s R x_c + t."""
+    """``_sweep_cameras`` at 3.0 and their closed-form masks [15, 120, 160] of ``field``
+    placed by x_w = s R x_c + t."""
     from helpers import truth
 
-    az, el = np.radians(np.linspace(-70, 70, 15)), math.radians(32)
-    eyes = t + 3.0 * np.stack([np.cos(el) * np.sin(az), np.full_like(az, math.sin(el)), np.cos(el) * np.cos(az)], 1)
-    world = dc.Camera.look_at(eyes, t.tolist(), [0, 1, 0], (140.0, 140.0, 80.0, 60.0), (120, 160), dtype=torch.float64)
+    world = _sweep_cameras(t, 3.0)
     canon = dc.Camera(world.K, world.R @ torch.tensor(R), (world.R @ torch.tensor(t) + world.t) / s, world.size)
     masks = torch.isfinite(truth(field, canon)[0]).numpy()
     assert masks.any((1, 2)).all()
@@ -294,13 +300,12 @@ def test_a_round_solid_places_a_pedestal_table_that_a_box_puts_too_high():
 
 
 def _mesh_sweep(verts, faces, s, R, t):
-    """``_sweep``'s cameras and the masks [15, 120, 160] of a canonical mesh placed by x_w = s R x_c + t."""
+    """``_sweep_cameras`` at 3.2 (the table whole in every frame) and the masks [15, 120, 160]
+    of a canonical mesh placed by x_w = s R x_c + t."""
     from pipeline.stages.lin import Raycaster
     from pipeline.stages.views import mesh_silhouettes
 
-    az, el = np.radians(np.linspace(-70, 70, 15)), math.radians(32)
-    eyes = t + 3.2 * np.stack([np.cos(el) * np.sin(az), np.full_like(az, math.sin(el)), np.cos(el) * np.cos(az)], 1)
-    world = dc.Camera.look_at(eyes, t.tolist(), [0, 1, 0], (140.0, 140.0, 80.0, 60.0), (120, 160), dtype=torch.float64)
+    world = _sweep_cameras(t, 3.2)
     masks = mesh_silhouettes(Raycaster(verts, faces), world, s, R, t)
     assert masks.any((1, 2)).all()
     return world, masks
