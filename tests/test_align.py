@@ -235,9 +235,10 @@ def test_the_box_of_the_outlines_places_what_the_open_arc_hull_gets_wrong():
     assert s0 > 1.1 * s and np.linalg.norm(c0 - t) > 0.1 * s, (s0, c0)
     support, free = outline_support(masks)
     assert 0 < (~free).any(1).sum() < len(free)  # a few views cut the table at the frame's border
-    c, scale, rms = fit_solid(world, support, free, hull, R)
+    c, half, scale, rms = fit_solid(world, support, free, hull, R)
     # The legs stand 0.08 in from the top's corners, so the box's lower corners overhang the
     # outlines and it comes out a little low (0.42 against 0.455 half-height).
+    assert np.allclose(half / (s * np.array([0.8, 0.35, 0.43])), 1, atol=0.1), half
     assert np.linalg.norm(c - t) < 0.04 * s, c  # 0.025 (the hull: 0.21)
     assert abs(scale / s - 1) < 0.03 and rms < 2.0, (scale, rms)
 
@@ -289,14 +290,14 @@ def test_a_round_solid_places_a_pedestal_table_that_a_box_puts_too_high():
     heading, sharpness, _ = solid_heading(world, support, free, hull, np.eye(3))
     assert sharpness > BOX_AXES, sharpness
     R0 = Rotation.from_euler("y", heading).as_matrix()
-    c_box, s_box, rms_box = fit_solid(world, support, free, hull, R0, "box")
-    c, scale, rms = fit_solid(world, support, free, hull, R0, "round")
+    c_box, _, _, rms_box = fit_solid(world, support, free, hull, R0, "box")
+    c, _, scale, rms = fit_solid(world, support, free, hull, R0, "round")
     assert np.linalg.norm(c_box - t) > 0.08 * s, c_box
     assert np.linalg.norm(c - t) < 0.03 * s, c
     assert abs(scale / s - 1) < 0.03, scale
     assert rms < 0.5 * rms_box, (rms, rms_box)
     # A square foot fits a disc worse than a round one does: the round solid is chosen.
-    assert fit_solid(world, support, free, hull, R0, "pedestal")[2] > 1.5 * rms
+    assert fit_solid(world, support, free, hull, R0, "pedestal").rms > 1.5 * rms
 
 
 def _mesh_sweep(verts, faces, s, R, t):
@@ -326,6 +327,6 @@ def test_a_pedestals_square_foot_gives_the_heading_its_round_top_lacks():
     assert abs(math.degrees(heading) - 65) < 2.0, math.degrees(heading)
     assert sharpness < 0.6, sharpness
     R0 = Rotation.from_euler("y", heading).as_matrix()
-    c, scale, _ = fit_solid(world, support, free, hull, R0, "pedestal")
+    c, _, scale, _ = fit_solid(world, support, free, hull, R0, "pedestal")
     assert np.linalg.norm(c - t) < 0.03 * s and abs(scale / s - 1) < 0.03, (c, scale)
-    assert rms < 0.7 * fit_solid(world, support, free, hull, R0, "round")[2]
+    assert rms < 0.7 * fit_solid(world, support, free, hull, R0, "round").rms

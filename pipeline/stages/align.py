@@ -16,8 +16,10 @@
   sharply better at one heading than at others (``solid_heading``: the object has axes), the
   box places it and that heading's four quarter turns are the only hypotheses (twelve
   hand-held scenes: scale 0.95-1.00, centre within 0.01-0.08 of the truth); where none does,
-  a round solid with a free foot places it (three round pedestal tables: centre 0.12-0.18
-  off with a box, 0.01-0.05 with the round solid; docs/reconstruction.md, "Open arcs");
+  a round solid or a pedestal (a round top on a square foot, whose heading gives eighth-turn
+  hypotheses) places it where it fits the outlines better than the box (three round
+  pedestal tables: centre 0.12-0.18 off with a box, 0.013-0.032 now; docs/reconstruction.md,
+  "Round objects on open arcs");
 - up: the direction perpendicular to the cameras' image x axes (cameras are held level),
   signed by their mean up;
 - heading: ``cfg.align.headings`` rotations about up, each scored by the silhouette IoU of
@@ -30,6 +32,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -187,14 +190,21 @@ def _solid_points(x: np.ndarray, R: np.ndarray, solid: str) -> np.ndarray:
     return x[:3] + local @ R.T
 
 
+class SolidFit(NamedTuple):
+    """A fitted solid normalised as DeepSDF normalises a shape in its axes R: its bounding
+    box's world centre [3] and half-sizes [3] along R's axes, 1.03 x its radius about that
+    centre (the similarity's scale), and the RMS residual in pixels."""
+    centre: np.ndarray
+    half: np.ndarray
+    scale: float
+    rms: float
+
+
 def fit_solid(cams: dc.Camera, support: np.ndarray, free: np.ndarray, hull: np.ndarray, R: np.ndarray,
-              solid: str = "box") -> tuple[np.ndarray, float, float]:
+              solid: str = "box") -> SolidFit:
     """The ``SOLIDS[solid]`` with axes R (columns, world) whose outline matches the masks'
     ``support`` [N, 8] on their ``free`` directions (``outline_support``), from the ``hull``'s
-    [V, 3] bounding box. Least squares in pixels, robust to a few bad masks. Returns the
-    solid normalised as DeepSDF normalises a shape in R's axes: its bounding box's world
-    centre [3] and 1.03 x its radius about that centre (the similarity's scale); and the RMS
-    residual in pixels."""
+    [V, 3] bounding box. Least squares in pixels, robust to a few bad masks."""
     from scipy.optimize import least_squares
 
     K = cams.K.double().numpy()
@@ -215,7 +225,8 @@ def fit_solid(cams: dc.Camera, support: np.ndarray, free: np.ndarray, hull: np.n
     local = (_solid_points(full(fit.x), R, solid) - fit.x[:3]) @ R
     mid = (local.min(0) + local.max(0)) / 2
     radius = float(np.linalg.norm(local - mid, axis=1).max())
-    return fit.x[:3] + R @ mid, 1.03 * radius, float(np.sqrt(np.mean(fit.fun[used.ravel()] ** 2)))
+    return SolidFit(fit.x[:3] + R @ mid, (local.max(0) - local.min(0)) / 2, 1.03 * radius,
+                    float(np.sqrt(np.mean(fit.fun[used.ravel()] ** 2))))
 
 
 # A box fits the outlines this much better at its best heading than at the median one:
@@ -231,7 +242,7 @@ def solid_heading(cams: dc.Camera, support: np.ndarray, free: np.ndarray, hull: 
     residual over the median one of 12 headings 7.5 degrees apart (small: the object has
     axes; near 1: it is round); and that RMS in pixels. Three halvings of the step around the
     best refine it to a degree."""
-    rms = lambda th: fit_solid(cams, support, free, hull, R_up @ _yaw(th), solid)[2]  # noqa: E731
+    rms = lambda th: fit_solid(cams, support, free, hull, R_up @ _yaw(th), solid).rms  # noqa: E731
     step = math.pi / 24
     tried = {k * step: rms(k * step) for k in range(12)}
     typical = float(np.median(list(tried.values())))
@@ -315,7 +326,7 @@ def _align(cfg, workdir: Path) -> dict:
             # (round tables: 1.5-2.9 px against 7.9-9.6; the demo's chair from estimated
             # masks, not sharp either: 11.5 against 7.3).
             foot, _, foot_rms = solid_heading(cams, support, free, hull, R_up, "pedestal")
-            round_rms = fit_solid(cams, support, free, hull, R_up @ _yaw(foot), "round")[2]
+            round_rms = fit_solid(cams, support, free, hull, R_up @ _yaw(foot), "round").rms
             solids = {"box": axes[2], "pedestal": foot_rms, "round": round_rms}
             placement = min(solids, key=solids.get)
             heading = foot if placement == "pedestal" else heading
@@ -329,7 +340,7 @@ def _align(cfg, workdir: Path) -> dict:
     def score(theta: float) -> dict:
         R = R_up @ _yaw(theta)
         if open_arc:
-            centre, scale, _ = fit_solid(cams, support, free, hull, R, placement)
+            centre, _, scale, _ = fit_solid(cams, support, free, hull, R, placement)
         else:
             centre, scale = _normalisation(hull, voxel, R)
         sil = mesh_silhouettes(caster, small, scale, R, centre)
@@ -338,7 +349,7 @@ def _align(cfg, workdir: Path) -> dict:
                      "t": centre.tolist(), "scale": scale, "iou": iou})
         return hyps[-1]
 
-    if placement == "pedestal" or placement == "box" and axes[1] < BOX_AXES:
+    if placement == "pedestal" or (placement == "box" and axes[1] < BOX_AXES):
         # The object's axes from the solid that fits its outlines (the box: within a degree on
         # the hand-held tables, where the mean shape's IoU was flat to 0.03 over every heading
         # and chose one 17 degrees off); the mean shape picks among the turns that look the
