@@ -236,6 +236,85 @@ def test_contact_gap_has_no_column_under_a_shelf_between_lost_legs():
     assert under.sum() > 100 and not gap[under].any(), (under.sum(), gap[under].mean())
 
 
+def _render_leg_on_ground(K, R, t, size, leg=(0.2, 0.0, 0.05, 0.3)):
+    """Frames [N, H, W, 3] uint8 ray cast in closed form: a textured ground (world y down, the
+    plane y = 0.9; grey levels a sum of sines of the ground point, on a disc of radius 1,
+    grey 200 beyond) and a vertical cylinder of
+    one colour standing on it (axis x, z, radius, top y); and each view's leg pixels [N, H, W]
+    with the height of their point above the ground [N, H, W] (0 elsewhere)."""
+    x0, z0, r, top = leg
+    H, W = size
+    v, u = np.mgrid[0:H, 0:W] + 0.5
+    frames, legs, heights = [], [], []
+    for k in range(len(K)):
+        fx, fy, cx, cy = K[k]
+        d = np.stack([(u - cx) / fx, (v - cy) / fy, np.ones_like(u)], -1) @ R[k]  # world, z-depth 1
+        o = -R[k].T @ t[k]
+        s_g = (0.9 - o[1]) / d[..., 1]
+        X = o + s_g[..., None] * d
+        tex = 128 + 45 * np.sin(9 * X[..., 0]) * np.cos(7 * X[..., 2]) + 35 * np.sin(13 * X[..., 0] + 11 * X[..., 2])
+        on = (s_g > 0) & (np.hypot(X[..., 0], X[..., 2]) < 1.0)  # a disc: farther, it would alias
+        # The cylinder: |(o + s d - axis)_xz| = r, nearest root.
+        a = d[..., 0] ** 2 + d[..., 2] ** 2
+        b = 2 * ((o[0] - x0) * d[..., 0] + (o[2] - z0) * d[..., 2])
+        c = (o[0] - x0) ** 2 + (o[2] - z0) ** 2 - r * r
+        disc = b * b - 4 * a * c
+        s_c = (-b - np.sqrt(np.maximum(disc, 0))) / (2 * a)
+        y_c = o[1] + s_c * d[..., 1]
+        hit = (disc > 0) & (s_c > 0) & (y_c > top) & (y_c < 0.9) & (s_c < s_g)
+        grey = np.where(hit, 70.0, np.where(on, tex, 200.0))
+        frames.append(np.repeat(np.clip(grey, 0, 255).astype(np.uint8)[..., None], 3, -1))
+        legs.append(hit)
+        heights.append(np.where(hit, 0.9 - y_c, 0.0))
+    return np.stack(frames), np.stack(legs), np.stack(heights)
+
+
+def test_ground_residual_is_small_on_the_ground_and_large_on_a_leg_standing_on_it():
+    """A uniform leg on a textured ground, 16 views round it (closed-form ray casting): through
+    the ground's homography the ground matches the views 22.5 and 45 degrees round (residual
+    below GROUND_SAME on 95% of it), the leg does not, from a tenth of its height up (90% above)."""
+    K, R, t, size, target, *_ = _ball_on_two_legs()
+    frames, legs, heights = _render_leg_on_ground(K, R, t, size)
+    C = -np.einsum("nji,nj->ni", R, t)
+    plane = (np.array([0.0, -1.0, 0.0]), -0.9)
+    ground, leg = [], []
+    for i in range(0, len(K), 4):
+        nb = segment.ground_neighbours(C, target, i)
+        assert len(nb) == 4 and min(np.degrees(np.arccos(np.clip(
+            (C[j] - target) @ (C[i] - target) / np.linalg.norm(C[j] - target) / np.linalg.norm(C[i] - target), -1, 1)))
+            for j in nb) >= segment.GROUND_BASELINE_DEG
+        res = segment.ground_residual(i, frames, K, R, t, plane, nb)
+        # The ground away from the leg (3 pixels off its outline), where the views see it.
+        off = ~(cv2.dilate(legs[i].astype(np.uint8), np.ones((7, 7), np.uint8)) > 0) & np.isfinite(res)
+        off &= _ray_distances(K[i:i + 1], R[i:i + 1], t[i:i + 1], size, np.array([0.2, 0, 0]), 0.3, 0.9)[0] > 0.15
+        off &= ~(cv2.dilate((frames[i, ..., 0] == 200).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0)  # the disc's edge
+        ground.append(res[off])
+        leg.append(res[legs[i] & (heights[i] > 0.06) & np.isfinite(res)])
+    ground, leg = np.concatenate(ground), np.concatenate(leg)
+    assert len(ground) > 5000 and len(leg) > 200
+    assert np.percentile(ground, 95) < segment.GROUND_SAME, np.percentile(ground, [50, 95])
+    assert (leg > segment.GROUND_SAME).mean() > 0.9, np.percentile(leg, [10, 50])
+
+
+def test_contact_gap_without_feet_is_the_space_under_the_hull_less_the_ground():
+    """A ball whose masks lost both its legs whole (the hull ends 0.65 above the ground, 0.93
+    of its height: above contact_max, so no foot takes a column). Given the views' ground
+    residual (large where a leg stands in front of the ground, as ground_residual finds it,
+    small elsewhere), the lost legs are unsure and the ground the residual matches is not;
+    without it, nothing is."""
+    K, R, t, size, target, g, kept, whole, legs = _ball_on_two_legs()
+    ball = np.linalg.norm(g - [0, -0.1, 0], axis=1) < 0.35
+    masks = np.stack([segment.hull_footprint(g[ball], K[i], R[i], t[i], size, 0.01) for i in range(len(K))])
+    truth = np.stack([segment.hull_footprint(g[whole], K[i], R[i], t[i], size, 0.01) for i in range(len(K))])
+    cfg, plane = segment.SegmentConfig(), (np.array([0.0, -1.0, 0.0]), -0.9)
+    lost = truth & ~masks
+    residual = np.where(lost, 30.0, 1.0)
+    assert not segment.contact_gap(masks, K, R, t, target, 1.0, plane, cfg).any()
+    gap = segment.contact_gap(masks, K, R, t, target, 1.0, plane, cfg, residual=residual)
+    assert lost.sum() > 1000 and gap[lost].mean() > 0.95, gap[lost].mean()
+    assert not (gap & ~lost).any() and not (gap & masks).any()
+
+
 def test_ground_plane_from_points():
     rng = np.random.default_rng(0)
     up = np.array([0.0, -1.0, 0.0])  # OpenCV world: y down
