@@ -23,11 +23,7 @@ any) give its radius and the ground it stands on. Then, per view:
    views hold. So did a second GrabCut that dropped the stereo's labels: the gaps between a
    backrest's slats, which few views of a handheld arc see through, filled in.)
 4. **Contact gap** (``contact_slab``): where the hull ends above the ground, the pixels that
-   see the gap between them are marked unsure rather than background (see ``contact_gap``);
-   where no foot of the hull is near enough the ground to take a column, the whole space
-   under the hull is, less what the ground itself fills (``ground_residual``: through the
-   ground's homography a view matches views round the object where it sees the ground, and
-   not where something stands in front of it).
+   see the gap between them are marked unsure rather than background (see ``contact_gap``).
 
 Frames: the frames' own pixel convention (centres at +0.5, K = fx, fy, cx, cy).
 """
@@ -265,55 +261,6 @@ def keep_main(mask: np.ndarray, seeds: np.ndarray | None = None, share: float = 
     return np.isin(lab, cand[area >= share * area.max()])
 
 
-# The ground test (``ground_residual``). Module constants, not SegmentConfig fields, measured
-# on one scene (pmo_ground table 10002, 8 of its views, the ground within the object's radius
-# of its centre): the gravel's residual is below 4 grey levels at 89% of its pixels, the
-# object's, where it stands in front of that ground, at 2% (median 17).
-GROUND_BASELINE_DEG = 15.0  # the views compared, at least this far round the object (parallax)
-GROUND_SAME = 4.0  # mean colour difference (3x3 window, grey levels) below which a pixel is the ground
-
-
-def ground_residual(i: int, frames: np.ndarray, K, R, t, plane, nbrs: list[int]) -> np.ndarray:
-    """How far [H, W] (grey levels) view ``i``'s colours are from the ground's: each neighbour
-    in ``nbrs`` warped onto view ``i`` through the ground ``plane``'s homography, the mean
-    absolute colour difference over a 3x3 window, the mean of the best two neighbours (a
-    ground pixel that one neighbour sees behind the object still matches the others). Small
-    on the ground, large on what stands in front of it, inf where fewer than two see it."""
-    N, H, W = frames.shape[:3]
-    Ki_inv = np.linalg.inv(cv_matrix(K[i]))
-    n_i = R[i] @ plane[0]
-    z = plane[1] + n_i @ t[i]  # the plane in camera i: n_i . X = z
-    a = frames[i].astype(np.float32)
-    ones = np.ones((H, W), np.float32)
-    diffs = []
-    for j in nbrs:
-        Rij = R[j] @ R[i].T
-        Hm = cv_matrix(K[j]) @ (Rij + np.outer(t[j] - Rij @ t[i], n_i) / z) @ Ki_inv
-        b = cv2.warpPerspective(frames[j].astype(np.float32), Hm, (W, H), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP)
-        seen = cv2.warpPerspective(ones, Hm, (W, H), flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP) > 0
-        diffs.append(np.where(seen, cv2.blur(np.abs(a - b).mean(-1), (3, 3)), np.inf))
-    if len(diffs) < 2:
-        return np.full((H, W), np.inf)
-    return np.sort(np.stack(diffs), 0)[:2].mean(0)
-
-
-def ground_neighbours(C: np.ndarray, centre: np.ndarray, i: int, n: int = 4) -> list[int]:
-    """The ``n`` views nearest view ``i`` round the ``centre`` among those at least
-    ``GROUND_BASELINE_DEG`` from it (camera centres C [N, 3]): nearer ones barely move a leg's
-    lower half off itself (at 9 degrees the residual fell to the gravel's below half height)."""
-    d = (C - centre) / np.linalg.norm(C - centre, axis=1, keepdims=True)
-    ang = np.degrees(np.arccos(np.clip(d @ d[i], -1, 1)))
-    far = np.nonzero(ang >= GROUND_BASELINE_DEG)[0]
-    return [int(j) for j in far[np.argsort(ang[far])][:n]]
-
-
-def _lifted(hull: tuple, plane, cfg: SegmentConfig) -> bool:
-    """Whether the loose vote hull ends above the ground by two voxels or more (as ``contact_gap``)."""
-    X, share, step = hull
-    X = X[share >= cfg.hull_keep]
-    return plane is not None and len(X) > 0 and float((X @ plane[0] - plane[1]).min()) >= 2 * step
-
-
 def pixels_of(X: np.ndarray, K, R, t, size: tuple[int, int]):
     """Where world points X [M, 3] fall in a camera K (fx, fy, cx, cy), R, t of ``size``
     (H, W): integer rows and columns [M] (the frames' convention: pixel k spans [k, k + 1);
@@ -463,7 +410,7 @@ def _feet(occ: np.ndarray, step: float, top: float, cfg: SegmentConfig) -> list[
 
 
 def contact_gap(masks: np.ndarray, K, R, t, centre: np.ndarray, radius: float, plane,
-                cfg: SegmentConfig, hull: tuple | None = None, residual: np.ndarray | None = None) -> np.ndarray:
+                cfg: SegmentConfig, hull: tuple | None = None) -> np.ndarray:
     """Pixels [N, H, W] bool that a mask calls background where the object may stand: rays
     through the gap between a foot of the vote hull and the ground below it.
 
@@ -487,14 +434,7 @@ def contact_gap(masks: np.ndarray, K, R, t, centre: np.ndarray, radius: float, p
     different legs cross), and each became a foot, its column background seen
     from every side (handheld table 10001: 0.7% of the pixels unsure, 0.5% of them object).
     (pmo_ground chair 10000 with COLMAP's poses: a gap of 16% of the hull's height.)
-    ``hull``: ``vote_hull`` of these masks, where the caller has it.
-
-    With the views' ``residual`` [N, H, W] (``ground_residual``) and no foot that takes a column
-    (the lowest more than ``contact_max`` up: pmo_ground table 10002 lost its dark legs
-    against the gravel over 0.54 of its height), the column is the whole hull's footprint down
-    from its lowest level, and the pixels that match the ground (``GROUND_SAME``) stay
-    background: what a view sees of the ground is empty space in front of it, a lost leg's
-    pixels do not match."""
+    ``hull``: ``vote_hull`` of these masks, where the caller has it."""
     N, H, W = masks.shape
     none = np.zeros(masks.shape, bool)
     if plane is None:
@@ -536,9 +476,6 @@ def contact_gap(masks: np.ndarray, K, R, t, centre: np.ndarray, radius: float, p
     under_sure[ab[:, 0], ab[:, 1]] = True
     under_sure = cv2.dilate(under_sure.astype(np.uint8), np.ones((3, 3), np.uint8)) > 0  # a level is a noisy slice
     feet = [(height, cells & under_sure) for height, cells in feet if (cells & under_sure).any()]
-    whole = not feet and residual is not None
-    if whole:
-        feet = [(kb * step, occ.any(0))]
     gap = []
     for height, cells in feet:
         cells = cv2.dilate(cells.astype(np.uint8), np.ones((g, g), np.uint8)) > 0
@@ -549,8 +486,7 @@ def contact_gap(masks: np.ndarray, K, R, t, centre: np.ndarray, radius: float, p
     if not gap:
         return none
     gap = np.concatenate(gap)
-    out = np.stack([hull_footprint(gap, K[i], R[i], t[i], (H, W), step) for i in range(N)]) & ~masks
-    return out & ~(residual < GROUND_SAME) if whole else out
+    return np.stack([hull_footprint(gap, K[i], R[i], t[i], (H, W), step) for i in range(N)]) & ~masks
 
 
 def hull_agreement(masks: np.ndarray, K, R, t, X: np.ndarray, step: float) -> float:
@@ -614,22 +550,13 @@ def estimate_masks(frames: np.ndarray, K: np.ndarray, R: np.ndarray, t: np.ndarr
     for _ in range(cfg.hull_passes):
         masks = refine_masks(frames, masks, hard, K, R, t, centre, radius, plane, cfg)
     hull = vote_hull(masks, K, R, t, centre, radius, plane, cfg.hull_keep)
-    none = np.zeros_like(masks)
-    unsure = contact_gap(masks, K, R, t, centre, radius, plane, cfg, hull) if cfg.contact_slab > 0 else none
-    contact = "feet" if unsure.any() else "none"
-    if cfg.contact_slab > 0 and contact == "none" and _lifted(hull, plane, cfg):
-        # The object rests on the ground, so a hull that ends above it with no foot near enough
-        # to take a column lost its parts there: the space under it, less the ground.
-        residual = np.stack([ground_residual(i, frames, K, R, t, plane, ground_neighbours(C, centre, i))
-                             for i in range(N)])
-        unsure = contact_gap(masks, K, R, t, centre, radius, plane, cfg, hull, residual)
-        contact = "under the hull" if unsure.any() else "none"
+    unsure = contact_gap(masks, K, R, t, centre, radius, plane, cfg, hull) if cfg.contact_slab > 0 \
+        else np.zeros_like(masks)
     X, share, step = hull
     agreement = hull_agreement(masks, K, R, t, X[share >= cfg.hull_keep], step)
     info = {"centre": centre.tolist(), "radius": radius, "camera_distance": dist,
             "ground_plane": None if plane is None else {"normal": plane[0].tolist(), "offset": plane[1]},
             "object_fraction": float(masks.mean()), "unsure_fraction": float(unsure.mean()),
             "hull_agreement": agreement,
-            "contact": contact,
             "points_from": "stereo" if stereo else "sfm"}
     return masks, unsure, info

@@ -125,8 +125,8 @@ def test_alignment_finds_the_object(scene, tmp_path):
 def test_alignment_places_a_round_pedestal_table_on_a_sweep(scene, tmp_path):
     """A round table on a cross foot, turned 20 degrees and seen from the hand-held sweep
     (140 degrees, given cameras): the box finds no sharp heading, the pedestal fits the
-    outlines best, its eight turns are the hypotheses (one placement for all), and the start
-    is placed within a few percent (a box sat 0.22 of the size too high on such a table: tests/test_align.py)."""
+    outlines best, its eight turns are the hypotheses, and the start is placed within a few
+    percent (a box sat 0.22 of the size too high on such a table: tests/test_align.py)."""
     import trimesh
     from test_align import _pedestal_table
 
@@ -144,9 +144,6 @@ def test_alignment_places_a_round_pedestal_table_on_a_sweep(scene, tmp_path):
     gt = json.loads((src / "gt" / "sim3.json").read_text())
     assert init["placement"] == "pedestal", (init["box_axes"], init["solids_rms_px"])
     assert len(init["hypotheses"]) == 8
-    # One pedestal, fitted at its foot's heading, places all eight turns (refitted at an odd
-    # eighth turn, its square foot stood 45 degrees off and the centre moved).
-    assert len({(tuple(h["t"]), h["scale"]) for h in init["hypotheses"]}) == 1
     assert np.linalg.norm(np.array(init["sim3"]["t"]) - np.array(gt["t"])) < 0.05 * gt["scale"], init["sim3"]
     assert abs(init["sim3"]["scale"] / gt["scale"] - 1) < 0.05, init["sim3"]
 

@@ -336,17 +336,10 @@ def _align(cfg, workdir: Path) -> dict:
     m = masks_at(masks[sel], small.size).numpy()
     sure = None if unsure is None else ~masks_at(unsure[sel], small.size).numpy()
     hyps = []
-    # A box or a pedestal's foot is the same solid turned by a quarter, so it is fitted once,
-    # at its heading, and places every turn: refitted at an odd eighth turn, the pedestal's
-    # square foot would stand 45 degrees off the one the outlines chose.
-    solid = fit_solid(cams, support, free, hull, R_up @ _yaw(heading), placement) \
-        if placement in ("box", "pedestal") else None
 
     def score(theta: float) -> dict:
         R = R_up @ _yaw(theta)
-        if solid is not None:
-            centre, scale = solid.centre, solid.scale
-        elif open_arc:
+        if open_arc:
             centre, _, scale, _ = fit_solid(cams, support, free, hull, R, placement)
         else:
             centre, scale = _normalisation(hull, voxel, R)

@@ -116,7 +116,7 @@ def _estimate(cfg, workdir: Path, cams, progress) -> tuple[np.ndarray, dict]:
     cv2.imwrite(str(workdir / "observe" / "masks_estimated.png"), np.concatenate(sheet, 1))
     return masks, unsure, {"masks_source": "estimated", "ground_plane": info["ground_plane"] is not None,
                            "object_radius": round(info["radius"] / info["camera_distance"], 3),
-                           "unsure_fraction": round(info["unsure_fraction"], 4), "contact_gap": info["contact"],
+                           "unsure_fraction": round(info["unsure_fraction"], 4),
                            "hull_agreement": round(info["hull_agreement"], 4)}
 
 
