@@ -391,12 +391,69 @@ def test_colmap_poses_repeat_exactly_for_the_same_frames(tmp_path):
         (wd / "frames").mkdir(parents=True)
         for f in frames:
             shutil.copy(f, wd / "frames" / f.name)
-        got, _, pts = poses.run_colmap(cfg, wd, [f.stem for f in frames], size, None)
+        got, _, pts, _ = poses.run_colmap(cfg, wd, [f.stem for f in frames], size, None)
         assert len(got) >= 8 and len(pts) > 100
         centres.append({n: -R.T @ t for n, (K, R, t) in got.items()})
     assert centres[0].keys() == centres[1].keys()
     for n in centres[0]:
         np.testing.assert_array_equal(centres[0][n], centres[1][n])
+
+
+def _synthetic_model(seed: int):
+    """COLMAP's own synthetic scene: 16 frames of one pinhole camera round 400 points, every
+    point seen by every frame, with 0.3 px of noise on the observations -> (noisy model,
+    the exact one)."""
+    import pycolmap
+
+    pycolmap.set_random_seed(seed)
+    opts = pycolmap.SyntheticDatasetOptions(num_rigs=1, num_frames_per_rig=16, num_points3D=400,
+                                            camera_model_id=pycolmap.CameraModelId.PINHOLE,
+                                            camera_params=[800.0, 800.0, 512.0, 384.0], num_points2D_without_point3D=0)
+    truth = pycolmap.synthesize_dataset(opts)
+    rec = pycolmap.Reconstruction(truth)
+    pycolmap.synthesize_noise(pycolmap.SyntheticNoiseOptions(point2D_stddev=0.3), rec)
+    return rec, truth
+
+
+def _centre_rmse(rec, truth) -> float:
+    """RMS distance of ``rec``'s camera centres from ``truth``'s after a similarity, over the
+    mean distance of the true centres from their centroid."""
+    from pipeline.stages.evaluate import umeyama
+
+    ids = sorted(i for i in rec.images if rec.images[i].has_pose)
+    A = np.array([rec.images[i].projection_center() for i in ids])
+    B = np.array([truth.images[i].projection_center() for i in ids])
+    s, R, t = umeyama(A, B)
+    return float(np.sqrt((np.linalg.norm(s * A @ R.T + t - B, axis=1) ** 2).mean()) / np.linalg.norm(B - B.mean(0), axis=1).mean())
+
+
+def test_misregistered_frames_are_dropped_and_the_rest_adjusted_again():
+    """One frame put into a wrong pose (turned 1.1 degrees, moved 0.02 units sideways: 3 px of
+    error where the others have 0.35, as a flipped PnP leaves a frame on a real scene) is
+    deregistered, and bundle adjustment of the rest keeps every other camera on the truth.
+    (Bundle adjustment alone would pull this small a turn back; the real flips sit in a
+    minimum of their own, so the wrong pose is not adjusted first.)"""
+    import pycolmap
+
+    from pipeline.stages import poses
+
+    rec, truth = _synthetic_model(0)
+    clean = pycolmap.Reconstruction(rec)
+    bad = sorted(rec.frames)[5]
+    T = rec.frames[bad].rig_from_world
+    turn = pycolmap.Rotation3d(np.array([0.0, 0.01, 0.0, 1.0]) / np.hypot(0.01, 1.0))
+    rec.frames[bad].rig_from_world = pycolmap.Rigid3d(turn * T.rotation, T.translation + np.array([0.02, 0.0, 0.0]))
+    err = poses.reprojection_errors(rec)
+    assert max(err.values()) > poses.MISREGISTERED_RATIO * np.median(list(err.values()))  # the case is made
+    before = _centre_rmse(rec, truth)
+    ba = pycolmap.BundleAdjustmentOptions(refine_focal_length=False, print_summary=False)
+    dropped = poses.drop_misregistered(rec, ba)
+    name = truth.images[[i for i in truth.images if truth.images[i].frame_id == bad][0]].name
+    assert [d["name"] for d in dropped] == [Path(name).stem] and dropped[0]["ratio"] > poses.MISREGISTERED_RATIO
+    assert rec.num_reg_images() == 15 and not rec.frames[bad].has_pose()
+    after = _centre_rmse(rec, truth)
+    assert after < 0.001 and after < before / 5  # 0.03% against 0.4% with the bad frame
+    assert poses.drop_misregistered(clean, ba) == []  # nothing to drop in the clean model
 
 
 def test_sequential_matching_closes_the_loop(tmp_path):

@@ -3,7 +3,8 @@
 Sources, first found wins: ``cameras.json`` with per-frame poses, a COLMAP sparse model
 (``sparse/`` or ``sparse/0``), a nerfstudio ``transforms.json``; otherwise pycolmap SfM on
 the frames (SIFT, exhaustive matching for a handful of frames, sequential for video,
-incremental mapping, the largest model kept). pycolmap always gets intrinsics: the ones in
+incremental mapping, the largest model kept, frames far off its others' reprojection error
+dropped). pycolmap always gets intrinsics: the ones in
 ``cameras.json`` when given, else a focal-length prior refined by bundle adjustment, since
 pycolmap 4.2.1 crashed on this CPU (in poselib's shared-focal relative pose) when the focal
 length was unknown. COLMAP's own log goes to ``colmap/colmap.log``.
@@ -146,13 +147,65 @@ def run_colmap(cfg, workdir: Path, names: list[str], size: tuple[int, int], K_kn
                 pycolmap.match_image_pairs(db, matching_options=matching, verification_options=verification,
                                            pairing_options=pycolmap.ImportedPairingOptions(match_list_path=pairs))
         models = pycolmap.incremental_mapping(db, workdir / images, col / "sparse", options=opts)
-    if not models:
-        raise InputError(workdir / "colmap", "COLMAP reconstructed no model (too little texture or overlap?)")
-    rec = max(models.values(), key=lambda m: m.num_reg_images())
+        if not models:
+            raise InputError(workdir / "colmap", "COLMAP reconstructed no model (too little texture or overlap?)")
+        rec = max(models.values(), key=lambda m: m.num_reg_images())
+        ba = pycolmap.BundleAdjustmentOptions(refine_focal_length=opts.ba_refine_focal_length, refine_principal_point=False,
+                                              refine_extra_params=opts.ba_refine_extra_params, print_summary=False)
+        ba.ceres.solver_options.num_threads = threads
+        misregistered = drop_misregistered(rec, ba)
     rec.write(str(col / "sparse"))
     pts = np.array([p.xyz for p in rec.points3D.values()], dtype=np.float64).reshape(-1, 3)
     poses, dist = _model_poses(rec, names, 1.0, col / "sparse")
-    return poses, dist, pts
+    return poses, dist, pts, misregistered
+
+
+# A frame whose mean reprojection error is several times the median frame's sits in a wrong
+# pose that bundle adjustment cannot leave. Seen on pmo_ground cars: two frames at 5.1-5.9x the
+# median (1.4-1.6 px), their centres 23% of the orbit's radius off (a flip of PnP on points
+# mostly on the ground); they pulled every other camera 1-5% off. Well-registered frames of
+# twelve such scenes were at most 2.0x. The floor keeps sub-pixel noise on near-perfect input
+# from counting.
+MISREGISTERED_RATIO = 3.0
+MISREGISTERED_MIN_PX = 0.75
+
+
+def reprojection_errors(rec) -> dict[int, float]:
+    """Mean reprojection error in pixels of each registered image of a pycolmap
+    Reconstruction, by image id."""
+    out = {}
+    for im in rec.images.values():
+        if not im.has_pose:
+            continue
+        obs = [p for p in im.points2D if p.has_point3D()]
+        if not obs:
+            continue
+        X = np.array([rec.points3D[p.point3D_id].xyz for p in obs])
+        xy = rec.cameras[im.camera_id].img_from_cam(im.cam_from_world() * X)
+        out[im.image_id] = float(np.linalg.norm(np.asarray(xy)[:, :2] - np.array([p.xy for p in obs]), axis=1).mean())
+    return out
+
+
+def drop_misregistered(rec, ba_options) -> list[dict]:
+    """Deregisters the frames of ``rec`` (in place) whose mean reprojection error is above
+    both ``MISREGISTERED_RATIO`` times the median frame's and ``MISREGISTERED_MIN_PX``, then
+    bundle-adjusts the rest. Never drops a third of the frames or more (then the median itself
+    is in doubt). -> ``[{"name", "error_px", "ratio"}]`` of those dropped."""
+    import pycolmap
+
+    err = reprojection_errors(rec)
+    if len(err) < 3:
+        return []
+    med = float(np.median(list(err.values())))
+    bad = [i for i, e in err.items() if e > max(MISREGISTERED_RATIO * med, MISREGISTERED_MIN_PX)]
+    if not bad or 3 * len(bad) >= len(err):
+        return []
+    out = [{"name": Path(rec.images[i].name).stem, "error_px": round(err[i], 3), "ratio": round(err[i] / med, 2)}
+           for i in sorted(bad, key=lambda i: rec.images[i].name)]
+    for i in bad:
+        rec.deregister_frame(rec.images[i].frame_id)
+    pycolmap.bundle_adjustment(rec, ba_options)
+    return out
 
 
 def undistort_frames(workdir: Path, names: list[str], K: np.ndarray, dist: np.ndarray | None, index) -> None:
@@ -178,7 +231,7 @@ def undistort_frames(workdir: Path, names: list[str], K: np.ndarray, dist: np.nd
 
 def _poses(cfg, workdir: Path, index, known: set[str]) -> dict:
     src, names, scale = Path(cfg.input), index.names, index.scale
-    K_known, poses, pts, source, dist = None, None, None, None, None
+    K_known, poses, pts, source, dist, misregistered = None, None, None, None, None, []
     if (src / CAMERAS).exists():
         K_known, poses, dist = from_cameras_json(src / CAMERAS, known, scale, index.source_size)
         source = "given" if poses else None
@@ -196,8 +249,8 @@ def _poses(cfg, workdir: Path, index, known: set[str]) -> dict:
             raise InputError(src, "no colour frames for COLMAP (depth or masks alone): give the poses in cameras.json")
         else:  # on the larger frames ingest kept for features, if any; K scaled to and fro
             f = index.sfm_scale / scale if index.sfm_scale else 1.0
-            poses, dist, pts = run_colmap(cfg, workdir, names, index.sfm_size,
-                                          None if K_known is None else K_known * f, index.sfm_dir, dist)
+            poses, dist, pts, misregistered = run_colmap(cfg, workdir, names, index.sfm_size,
+                                                         None if K_known is None else K_known * f, index.sfm_dir, dist)
             poses = {n: (K / f, R, t) for n, (K, R, t) in poses.items()}
             source = "colmap"
     used = [n for n in names if n in poses]
@@ -217,8 +270,12 @@ def _poses(cfg, workdir: Path, index, known: set[str]) -> dict:
         np.save(workdir / "points3D.npy", pts)
     warn = [f"poses: {len(dropped)} of {len(names)} frames have no pose and are left out: "
             f"{', '.join(dropped[:8])}{' ...' if len(dropped) > 8 else ''}"] if dropped else []
+    if misregistered:
+        ratios = ", ".join(f"{m['ratio']}x" for m in misregistered)
+        warn.append(f"poses: {len(misregistered)} of them registered badly (mean reprojection error {ratios} "
+                    f"the median frame's) and were dropped: {', '.join(m['name'] for m in misregistered)}")
     return {"poses_source": source, "frames_used": len(used), "dropped": dropped,
-            "points3D": 0 if pts is None else len(pts), "warnings": warn,
+            "points3D": 0 if pts is None else len(pts), "warnings": warn, "misregistered": misregistered,
             "distortion": None if dist is None else [round(float(v), 5) for v in dist]}
 
 
