@@ -184,6 +184,40 @@ def test_dist_tables_video_runs_two_methods_from_one_start(scene, tmp_path):  # 
     before = [p.read_text() for p in logs]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0 and [p.read_text() for p in logs] == before  # nothing ran again
+    # A record whose dist_mask settings differ from today's (as a changed default would make
+    # them): only dist_mask's cell runs again; lin's recorded row is kept as it was.
+    record = tmp_path / "out" / "video.json"
+    doc = json.loads(record.read_text())
+    lin_row = next(r for r in doc["rows"] if r["method"] == "lin")
+    doc["settings_key"], doc["method_keys"]["dist_mask"] = "older", "older"
+    record.write_text(json.dumps(doc))
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stdout[-1500:] + r.stderr[-1500:]
+    new = "".join(p.read_text() for p in logs)[len("".join(before)):]
+    ran = [line for line in new.splitlines() if line.startswith("$ ")]
+    assert len(ran) == 1 and "dist_mask-true" in ran[0] and "dist-sim" not in new
+    doc = json.loads(record.read_text())
+    assert next(r for r in doc["rows"] if r["method"] == "lin") == lin_row
+    assert {r["method"] for r in doc["rows"]} == {"lin", "dist_mask", "ceiling"} and doc["method_keys"]["dist_mask"] != "older"
+
+
+def test_video_record_keeps_the_rows_of_methods_whose_settings_held(tmp_path):
+    """One key a method: a changed setting of one method leaves the others' keys (and their
+    recorded rows) alone; a record without method keys counts only under the same table key."""
+    base = tables.resolved_runs(tables.VIDEO_BASE, tables.VIDEO_METHODS, [], ["chair"])
+    keys = tables.method_keys(tables.VIDEO_BASE, tables.VIDEO_METHODS, [], [], base)
+    changed = dict(tables.VIDEO_METHODS, dist_photo=[*tables.VIDEO_METHODS["dist_photo"], "optim.lr_code=0.003"])
+    keys2 = tables.method_keys(tables.VIDEO_BASE, changed, [], [], tables.resolved_runs(tables.VIDEO_BASE, changed, [], ["chair"]))
+    assert {m for m in keys if keys[m] != keys2[m]} == {"dist_photo"}
+    keys3 = tables.method_keys(tables.VIDEO_BASE, tables.VIDEO_METHODS, ["optim.iters=10"], [], base)
+    assert all(keys3[m] != keys[m] for m in tables.VIDEO_METHODS) and keys3["ceiling"] == keys["ceiling"]
+    rows = [{"category": "chair", "shape": "chair-10000", "method": m, "cameras": "true"} for m in keys]
+    (tmp_path / "video.json").write_text(json.dumps({"settings_key": "old", "method_keys": keys, "rows": rows}))
+    kept = tables.recorded(tmp_path, "video", "new", keys2)[("chair", "chair-10000")]
+    assert {r["method"] for r in kept} == set(keys) - {"dist_photo"}
+    assert len(tables.recorded(tmp_path, "video", "old", keys2)[("chair", "chair-10000")]) == len(keys)  # same table key
+    (tmp_path / "video.json").write_text(json.dumps({"settings_key": "old", "rows": rows}))  # made before method keys
+    assert tables.recorded(tmp_path, "video", "new", keys2) == {}
 
 
 def test_dist_tables_sparse_depth_runs_and_resumes(single, tmp_path):  # noqa: F811

@@ -126,18 +126,26 @@ def job_seconds(job: Path) -> float:
 
 # -- sparse depth ---------------------------------------------------------------------------
 
-def recorded(out: Path, name: str, key: str) -> dict[tuple[str, str], list[dict]]:
+def recorded(out: Path, name: str, key: str, method_keys: dict[str, str] | None = None) -> dict[tuple[str, str], list[dict]]:
     """The rows of ``<out>/<name>.json`` by (category, shape) when it was made with the same
     settings (``key``): cells a run on another machine or in another session finished (the
-    committed tables are the record), so they are not run again."""
+    committed tables are the record), so they are not run again. With ``method_keys`` (the
+    video table's, one a method), a record made with other settings still gives the rows of
+    each method whose own key it recorded unchanged."""
     path = out / f"{name}.json"
     if not path.exists():
         return {}
     doc = json.loads(path.read_text())
-    if doc.get("settings_key") != key:
+    if doc.get("settings_key") == key:
+        rows = doc.get("rows", [])
+    elif method_keys and isinstance(doc.get("method_keys"), dict):
+        had = doc["method_keys"]
+        rows = [r for r in doc.get("rows", []) if had.get(r["method"]) is not None
+                and had.get(r["method"]) == method_keys.get(r["method"])]
+    else:
         return {}
     by: dict[tuple[str, str], list[dict]] = {}
-    for r in doc.get("rows", []):
+    for r in rows:
         by.setdefault((r["category"], r["shape"]), []).append(r)
     return by
 
@@ -165,6 +173,17 @@ def resolved_runs(base: list[str], methods: dict[str, list[str]], overrides: lis
     weights = {c: hashlib.sha1((MODELS / c / "ModelParameters" / "latest.pth").read_bytes()).hexdigest()[:12]
                for c in categories if (MODELS / c / "ModelParameters" / "latest.pth").exists()}
     return {"runs": runs, "priors": weights}
+
+
+def method_keys(base: list[str], methods: dict[str, list[str]], overrides: list[str], sim: list[str],
+                resolved: dict) -> dict[str, str]:
+    """One key a method (its overrides and composed settings, the table's overrides and
+    dist-sim settings, the priors' weights) and one for ``ceiling`` (the priors): a default
+    only one method composes (``configs/observation/photometric.yaml``) makes that method's
+    recorded rows stale, not the whole table's."""
+    keys = {m: settings_key(base, ov, overrides, sim, resolved["runs"][m], resolved["priors"]) for m, ov in methods.items()}
+    keys["ceiling"] = settings_key(resolved["priors"])
+    return keys
 
 
 def sparse_scene(shape: Shape, work: Path, levels: list[str], overrides: list[str], sim: list[str],
@@ -374,18 +393,22 @@ def single_run(scene: Path, workdir: Path, overrides: list[str], log: Path) -> P
 def video_scene(shape: Shape, work: Path, methods: dict[str, list[str]], colmap: list[str], overrides: list[str],
                 sim: list[str], known: dict | None = None) -> list[dict]:
     want = {(m, "true") for m in methods} | {(m, "colmap") for m in colmap}
-    have = (known or {}).get((shape.category, shape.name), [])
-    if {(r["method"], r["cameras"]) for r in have} >= want:
-        return [r for r in have if (r["method"], r["cameras"]) in want or r["method"] == "ceiling"]
+    have = {(r["method"], r["cameras"]): r for r in (known or {}).get((shape.category, shape.name), [])}
+    if set(have) >= want:
+        return [r for k, r in have.items() if k in want or r["method"] == "ceiling"]
     log = work / "logs" / f"{shape.category}-{shape.tag}.log"
     scenes = {"true": work / "scenes" / shape.category / shape.tag,
               "colmap": work / "scenes" / shape.category / f"{shape.tag}-ground"}
-    simulate(shape, scenes["true"], "pmo", sim, log)
-    if colmap:
+    if {c for _, c in want - set(have)} & {"true"}:
+        simulate(shape, scenes["true"], "pmo", sim, log)
+    if {c for _, c in want - set(have)} & {"colmap"}:
         simulate(shape, scenes["colmap"], "pmo_ground", ["scene.cameras=intrinsics", *sim], log)
     rows = []
     for cams, names in (("true", list(methods)), ("colmap", colmap)):
         for m in names:
+            if (m, cams) in have:  # recorded with this method's settings: kept, not run again
+                rows.append(have[(m, cams)])
+                continue
             job = single_run(scenes[cams], work / "runs" / shape.category / shape.tag / f"{m}-{cams}",
                              [f"prior={shape.category}", "threads=1", *VIDEO_BASE, *VIDEO_METHODS[m], *overrides], log)
             rep = json.loads((job / "report.json").read_text())
@@ -475,9 +498,10 @@ def run_video(a, overrides: list[str], cmd: str) -> list[str]:
     methods = {m: VIDEO_METHODS[m] for m in (a.methods or VIDEO_METHODS)}
     colmap = a.colmap_methods if a.colmap_methods is not None else ["dist_mask"] if a.quick else list(methods)
     cats = [c for c in (a.categories or VIDEO_CATEGORIES) if c in VIDEO_CATEGORIES]
-    key = settings_key(VIDEO_BASE, methods, overrides, a.sim,
-                       resolved_runs(VIDEO_BASE, methods, overrides, VIDEO_CATEGORIES))
-    known = recorded(Path(a.out), "video", key)
+    resolved = resolved_runs(VIDEO_BASE, methods, overrides, VIDEO_CATEGORIES)
+    key = settings_key(VIDEO_BASE, methods, overrides, a.sim, resolved)
+    mkeys = method_keys(VIDEO_BASE, methods, overrides, a.sim, resolved)
+    known = recorded(Path(a.out), "video", key, mkeys)
     per = [held_out(cat, 1 if a.quick else a.n, work, real=False) for cat in cats]
     jobs = [(s, work, methods, colmap, overrides, a.sim, known) for s in _interleaved(per)]
     ours = {(j[0].category, j[0].name) for j in jobs}
@@ -486,7 +510,8 @@ def run_video(a, overrides: list[str], cmd: str) -> list[str]:
     def write(rows, errors):
         rows = rows + others
         _write(Path(a.out), "video", rows, VIDEO_COLUMNS, video_markdown(rows, cmd), cmd,
-               {"errors": errors, "methods": methods, "colmap_methods": colmap, "base": VIDEO_BASE, "settings_key": key})
+               {"errors": errors, "methods": methods, "colmap_methods": colmap, "base": VIDEO_BASE, "settings_key": key,
+                "method_keys": mkeys})
         video_figure(rows, Path(a.out) / "video.png")
 
     return _cells(jobs, video_scene, a.jobs, "video", write)[1]
