@@ -334,6 +334,43 @@ def test_start_code_is_the_best_candidate_by_iou(scene, tmp_path):
     assert all(0 <= v <= 1 for v in ious) and len(set(np.round(ious, 6))) > 1  # the candidates differ
 
 
+def test_start_code_without_masks_is_the_candidate_of_the_lowest_warp_loss(scene, tmp_path):
+    """The warp alone (``observation=photometric``: the masks place the object, the fit does
+    not see them): the candidates are scored by the warp's loss over the validation views,
+    and the lowest wins."""
+    from omegaconf import OmegaConf
+
+    from pipeline.config import compose
+    from pipeline.formats import _read_fit
+    from pipeline.stages.optimize import Problem, _params, _val_photo
+
+    src, prior = scene
+    dec, code = _fitted_small_decoder()
+    gen = torch.Generator().manual_seed(1)
+    codes = torch.cat([code[None], 0.3 * torch.randn(5, code.numel(), generator=gen)])
+    dec.save(tmp_path / "prior", codes=codes)
+    work = tmp_path / "work"
+    args = [f"prior_dir={tmp_path / 'prior'}", f"workdir={work}", *FAST, "optim.iters=2", "optim.start_candidates=3",
+            "observation=photometric", "observe.masks=given"]
+    r = _cli(src, *args)
+    assert r.returncode == 0, r.stderr[-2000:]
+    start = json.loads((work / "optim" / "result.json").read_text())["start"]
+    rows, photo, pixels = start["training_rows"], start["val_photo"], start["val_pixels"]
+    assert rows[0] is None and len(photo) == len(pixels) == 4
+    ok = [i for i in range(4) if i == 0 or pixels[i] >= 0.5 * pixels[0]]
+    assert start["chosen"] == min(ok, key=lambda i: photo[i]) and pixels[0] > 0
+    # a candidate covering no pixel scores 0 (the warp's mean over nothing) and must not win
+    assert all(photo[i] > 0 for i in ok) and len(set(np.round(photo, 6))) > 1
+    # the scores are the warp's loss of each candidate and its pixels, computed again here
+    cfg = OmegaConf.to_object(compose("recon", [f"input={src}", *args]))
+    prob = Problem(cfg, work)
+    init = _read_fit(work / "init.json")
+    for row, want, n in zip(rows, photo, pixels):
+        c = init.code if row is None else codes[row]
+        got = _val_photo(prob, *_params(init.sim, c.float()))
+        assert got[0] == pytest.approx(want, rel=1e-5) and got[1] == n
+
+
 def test_killed_optimize_resumes_to_the_same_result(scene, tmp_path):
     """With every optimised quantity on (code, similarity, camera updates, photometric term)."""
     src, prior = scene

@@ -415,22 +415,45 @@ def start_candidates(codes: torch.Tensor, k: int, seed: int) -> list[int]:
     return list(dict.fromkeys(int(((X - c) ** 2).sum(1).argmin()) for c in centres))
 
 
+def _val_photo(prob: "Problem", code, sim) -> tuple[float, int]:
+    """The warp's loss over the ``val_views`` whole views at ``image_side`` (each with its
+    partner), the views' mean, and the pixels the shape covers in them."""
+    losses, hits = [], 0
+    with torch.no_grad():
+        for v in _val_views(prob):
+            _, terms, _, out = prob.loss(code, sim, torch.tensor([int(v)], device=prob.dev))
+            losses.append(float(terms["photo"]))
+            hits += int(out.hit.sum())
+    return float(np.mean(losses)), hits
+
+
 def _start_code(cfg, prob: Problem, init: Fit) -> tuple[torch.Tensor, dict | None]:
     """The code the fit starts from: the aligned mean code or, with ``start_candidates`` > 0
     and training codes in the prior, whichever of the mean code and that many training codes
-    has the best silhouette IoU over the validation views at the aligned similarity. Where a
-    fit ends depends on where it starts (docs/reconstruction.md: of three chairs two end
-    better from the chosen training code, one worse)."""
+    has the best silhouette IoU over the validation views at the aligned similarity (without
+    masks: the lowest warp loss there). Where a fit ends depends on where it starts
+    (docs/reconstruction.md: of three chairs two end better from the chosen training code, one
+    worse; the warp alone on car 10008: "A start for the warp alone")."""
     mean = init.code.to(prob.dev)
     k, codes = cfg.optim.start_candidates, prob.prior.codes
-    if not k or codes is None or prob.masks is None or cfg.optim.freeze_code:
+    if not k or codes is None or (prob.masks is None and not prob.use_photo) or cfg.optim.freeze_code:
         return mean, None
     rows = start_candidates(codes, k, cfg.seed)
     cands = [mean] + [codes[i].float() for i in rows]
     _, sim = _params(init.sim, mean)
-    ious = [_val_iou(prob, c, sim, None) for c in cands]
-    best = int(np.argmax(ious))
-    return cands[best].clone(), {"training_rows": [None] + rows, "val_iou": ious, "chosen": best}
+    if prob.masks is not None:
+        ious = [_val_iou(prob, c, sim, None) for c in cands]
+        best = int(np.argmax(ious))
+        return cands[best].clone(), {"training_rows": [None] + rows, "val_iou": ious, "chosen": best}
+    # The warp's loss is a mean over the pixels a shape covers, blind to how many: a candidate
+    # covering under half the mean shape's pixels (the mean shape is what align placed) is
+    # not eligible, or a sliver of surface could win.
+    scored = [_val_photo(prob, c, sim) for c in cands]
+    photo = [p for p, _ in scored]
+    ok = [i for i, (_, n) in enumerate(scored) if i == 0 or n >= 0.5 * scored[0][1]]
+    best = min(ok, key=lambda i: photo[i])
+    return cands[best].clone(), {"training_rows": [None] + rows, "val_photo": photo,
+                                 "val_pixels": [n for _, n in scored], "chosen": best}
 
 
 # Align scores its headings with the prior's mean shape in 8 small views; where the object
