@@ -399,9 +399,10 @@ def video_scene(shape: Shape, work: Path, methods: dict[str, list[str]], colmap:
     log = work / "logs" / f"{shape.category}-{shape.tag}.log"
     scenes = {"true": work / "scenes" / shape.category / shape.tag,
               "colmap": work / "scenes" / shape.category / f"{shape.tag}-ground"}
-    if {c for _, c in want - set(have)} & {"true"}:
+    missing = {cams for _, cams in want - set(have)}  # the scenes a cell still needs
+    if "true" in missing:
         simulate(shape, scenes["true"], "pmo", sim, log)
-    if {c for _, c in want - set(have)} & {"colmap"}:
+    if "colmap" in missing:
         simulate(shape, scenes["colmap"], "pmo_ground", ["scene.cameras=intrinsics", *sim], log)
     rows = []
     for cams, names in (("true", list(methods)), ("colmap", colmap)):
