@@ -123,6 +123,10 @@ class OptimConfig:
     freeze_code: bool = False  # keep the start code (align.source=given with a code in init_file)
     freeze_sim: bool = False  # keep the start similarity (the placement known)
     start_candidates: int = 0  # >0: start from the best of the mean code and this many training codes
+    # >1 (with start_candidates): the best this many of those, and the mean code, are each
+    # fitted start_trial_steps steps on the same rays; the lowest loss over the last half wins
+    start_trials: int = 0
+    start_trial_steps: int = 10
     restarts: int = 0
     restart_iters: int = 10
     restart_sigma: float = 0.05
@@ -233,7 +237,8 @@ class ReconConfig:
                         ("align.resolution", 8),
                         ("optim.iters", 0), ("optim.views_per_step", 1), ("optim.rays_per_view", 0),
                         ("optim.image_side", 8), ("optim.ckpt_every", 1), ("optim.val_views", 1), ("optim.val_every", 1),
-                        ("optim.preview_every", 1),
+                        ("optim.preview_every", 1), ("optim.start_candidates", 0), ("optim.start_trials", 0),
+                        ("optim.start_trial_steps", 1),
                         ("deepsdf.iters", 1), ("deepsdf.samples_per_iter", 2), ("lin.resolution", 8),
                         ("export.resolution", 8),
                         ("export.overlays", 0), ("export.colour_views", 0),

@@ -371,6 +371,53 @@ def test_start_code_without_masks_is_the_candidate_of_the_lowest_warp_loss(scene
         assert got[0] == pytest.approx(want, rel=1e-5) and got[1] == n
 
 
+def test_start_trials_fit_the_best_candidates_and_keep_the_lowest_loss(scene, tmp_path):
+    """``optim.start_trials``: the best few candidates by IoU before any step, and the mean
+    code, are each fitted a few steps; the fit starts from the one whose loss over the last
+    half of them is lowest, and each recorded loss is that of the same steps taken again
+    here, step by step."""
+    from omegaconf import OmegaConf
+
+    from pipeline.config import compose
+    from pipeline.formats import _read_fit
+    from pipeline.stages.optimize import Problem, _optimizer, _params, _set_lr, tied_start
+
+    src, prior = scene
+    dec, code = _fitted_small_decoder()
+    gen = torch.Generator().manual_seed(1)
+    codes = code[None] + 0.3 * torch.randn(6, code.numel(), generator=gen)  # spheres of other sizes, none the start
+    dec.save(tmp_path / "prior", codes=codes)
+    work = tmp_path / "work"
+    args = [f"prior_dir={tmp_path / 'prior'}", f"workdir={work}", *FAST, "optim.iters=2", "optim.start_candidates=3",
+            "optim.start_trials=2", "optim.start_trial_steps=4"]
+    r = _cli(src, *args)
+    assert r.returncode == 0, r.stderr[-2000:]
+    result = json.loads((work / "optim" / "result.json").read_text())
+    start = result["start"]
+    before, trials = start["val_iou"], start["trials"]
+    top = sorted(range(4), key=lambda i: -before[i])[:2]
+    assert trials["candidates"] == top + ([] if 0 in top else [0]) and trials["steps"] == 4
+    assert start["chosen"] == trials["candidates"][int(np.argmin(trials["loss"]))]
+    cfg = OmegaConf.to_object(compose("recon", [f"input={src}", *args]))
+    prob = Problem(cfg, work)
+    init = tied_start(_read_fit(work / "init.json"), result["headings"])  # the heading the fit took
+    for cand, want in zip(trials["candidates"], trials["loss"]):
+        row = start["training_rows"][cand]
+        c, sim = _params(init.sim, (init.code if row is None else codes[row]).float(), cfg)
+        opt = _optimizer(cfg, c, sim)
+        rng = np.random.default_rng(cfg.seed)
+        losses = []
+        for it in range(4):
+            _set_lr(cfg, opt, it)
+            loss = prob.loss(c, sim, *prob.sample(rng))[0]
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            losses.append(loss.item())
+        assert np.mean(losses[2:]) == pytest.approx(want, rel=1e-6)
+    assert len(set(np.round(trials["loss"], 9))) == len(trials["loss"])  # the starts differ
+
+
 def test_killed_optimize_resumes_to_the_same_result(scene, tmp_path):
     """With every optimised quantity on (code, similarity, camera updates, photometric term)."""
     src, prior = scene

@@ -5,6 +5,7 @@ import json
 import math
 import shutil
 import subprocess
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -264,3 +265,22 @@ def test_video_key_sees_what_the_runs_resolve_to():
     other = tables.resolved_runs(tables.VIDEO_BASE, m, ["optim.lr_code=0.01", "hydra/launcher=joblib"], ["chair"])
     assert other["runs"]["dist_photo"]["optim"]["lr_code"] == 0.01
     assert tables.settings_key(r) != tables.settings_key(other)
+
+
+def test_an_option_at_its_neutral_value_leaves_the_keys_as_they_were():
+    """A setting added after a record was made (``optim.start_trials``) is left out of a
+    method's key while it changes nothing (0 or 1 trials), and counts once it does."""
+    m = {"dist_mask": tables.VIDEO_METHODS["dist_mask"]}
+    plain = tables.resolved_runs(tables.VIDEO_BASE, m, [], ["chair"])
+    assert "start_trials" not in plain["runs"]["dist_mask"]["optim"]
+    assert "start_candidates" in plain["runs"]["dist_mask"]["optim"]  # only the listed fields go
+    one = tables.resolved_runs(tables.VIDEO_BASE, m, ["optim.start_trials=1", "optim.start_trial_steps=7"], ["chair"])
+    assert tables.settings_key(one) == tables.settings_key(plain)
+    three = tables.resolved_runs(tables.VIDEO_BASE, m, ["optim.start_trials=3"], ["chair"])
+    assert three["runs"]["dist_mask"]["optim"]["start_trials"] == 3
+    assert tables.settings_key(three) != tables.settings_key(plain)
+    # the committed record's keys hold (made before the option existed)
+    rec = json.loads((Path(__file__).resolve().parents[1] / "docs" / "tables" / "video.json").read_text())
+    keys = tables.method_keys(tables.VIDEO_BASE, tables.VIDEO_METHODS, [], [],
+                              tables.resolved_runs(tables.VIDEO_BASE, tables.VIDEO_METHODS, [], ["chair", "plane", "car"]))
+    assert keys == rec["method_keys"]

@@ -154,6 +154,22 @@ def settings_key(*parts) -> str:
     return hashlib.sha1(json.dumps(parts, sort_keys=True, default=str).encode()).hexdigest()[:12]
 
 
+# Settings added after a table's record was made: where a method's values do what the code
+# did before they existed, they are left out of its key, so that a new option, off by default,
+# does not make every recorded row stale (the video table: about 5 h to make again here).
+# (section, its fields, "at these values the fields change nothing")
+NEUTRAL = [("optim", ("start_trials", "start_trial_steps"), lambda s: s["start_trials"] <= 1)]
+
+
+def without_neutral(settings: dict) -> dict:
+    """``settings`` (composed, as a dict) less the NEUTRAL fields at their neutral values."""
+    out = dict(settings)
+    for section, fields, neutral in NEUTRAL:
+        if isinstance(out.get(section), dict) and neutral(out[section]):
+            out[section] = {k: v for k, v in out[section].items() if k not in fields}
+    return out
+
+
 def resolved_runs(base: list[str], methods: dict[str, list[str]], overrides: list[str],
                   categories: list[str]) -> dict:
     """What a table's runs are, beyond the overrides it passes: each method's composed
@@ -169,7 +185,7 @@ def resolved_runs(base: list[str], methods: dict[str, list[str]], overrides: lis
     runs = {}
     for m, ov in methods.items():
         cfg = OmegaConf.to_container(compose("recon", ["input=x", *base, *ov, *plain]), resolve=False)
-        runs[m] = {k: v for k, v in cfg.items() if k not in ("input", "workdir", "prior")}
+        runs[m] = without_neutral({k: v for k, v in cfg.items() if k not in ("input", "workdir", "prior")})
     weights = {c: hashlib.sha1((MODELS / c / "ModelParameters" / "latest.pth").read_bytes()).hexdigest()[:12]
                for c in categories if (MODELS / c / "ModelParameters" / "latest.pth").exists()}
     return {"runs": runs, "priors": weights}

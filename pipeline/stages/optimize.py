@@ -427,13 +427,15 @@ def _val_photo(prob: "Problem", code, sim) -> tuple[float, int]:
     return float(np.mean(losses)), hits
 
 
-def _start_code(cfg, prob: Problem, init: Fit) -> tuple[torch.Tensor, dict | None]:
+def _start_code(cfg, prob: Problem, init: Fit, progress=None) -> tuple[torch.Tensor, dict | None]:
     """The code the fit starts from: the aligned mean code or, with ``start_candidates`` > 0
     and training codes in the prior, whichever of the mean code and that many training codes
     has the best silhouette IoU over the validation views at the aligned similarity (without
     masks: the lowest warp loss there). Where a fit ends depends on where it starts
     (docs/reconstruction.md: of three chairs two end better from the chosen training code, one
-    worse; the warp alone on car 10008: "A start for the warp alone")."""
+    worse; the warp alone on car 10008: "A start for the warp alone"). With ``start_trials``
+    > 1 the best that many (and the mean code) are each fitted ``start_trial_steps`` steps
+    first, and the lowest loss then wins (``_trial``)."""
     mean = init.code.to(prob.dev)
     k, codes = cfg.optim.start_candidates, prob.prior.codes
     if not k or codes is None or (prob.masks is None and not prob.use_photo) or cfg.optim.freeze_code:
@@ -443,17 +445,41 @@ def _start_code(cfg, prob: Problem, init: Fit) -> tuple[torch.Tensor, dict | Non
     _, sim = _params(init.sim, mean)
     if prob.masks is not None:
         ious = [_val_iou(prob, c, sim, None) for c in cands]
-        best = int(np.argmax(ious))
-        return cands[best].clone(), {"training_rows": [None] + rows, "val_iou": ious, "chosen": best}
-    # The warp's loss is a mean over the pixels a shape covers, blind to how many: a candidate
-    # covering under half the mean shape's pixels (the mean shape is what align placed) is
-    # not eligible, or a sliver of surface could win.
-    scored = [_val_photo(prob, c, sim) for c in cands]
-    photo = [p for p, _ in scored]
-    ok = [i for i, (_, n) in enumerate(scored) if i == 0 or n >= 0.5 * scored[0][1]]
-    best = min(ok, key=lambda i: photo[i])
-    return cands[best].clone(), {"training_rows": [None] + rows, "val_photo": photo,
-                                 "val_pixels": [n for _, n in scored], "chosen": best}
+        order = sorted(range(len(cands)), key=lambda i: -ious[i])  # stable: the first best leads
+        info = {"training_rows": [None] + rows, "val_iou": ious}
+    else:
+        # The warp's loss is a mean over the pixels a shape covers, blind to how many: a
+        # candidate covering under half the mean shape's pixels (the mean shape is what align
+        # placed) is not eligible, or a sliver of surface could win.
+        scored = [_val_photo(prob, c, sim) for c in cands]
+        photo = [p for p, _ in scored]
+        ok = [i for i, (_, n) in enumerate(scored) if i == 0 or n >= 0.5 * scored[0][1]]
+        order = sorted(ok, key=lambda i: photo[i])
+        info = {"training_rows": [None] + rows, "val_photo": photo, "val_pixels": [n for _, n in scored]}
+    best = order[0]
+    tried = order[:cfg.optim.start_trials]
+    if len(tried) > 1:
+        tried += [] if 0 in tried else [0]  # the mean code, align's own start, is always tried
+        if progress:
+            progress(0, cfg.optim.iters, f"fitting {len(tried)} start codes {cfg.optim.start_trial_steps} steps each")
+        losses = [_trial(cfg, prob, init.sim, cands[i]) for i in tried]
+        best = tried[int(np.argmin(losses))]
+        info["trials"] = {"candidates": tried, "steps": cfg.optim.start_trial_steps, "loss": losses}
+    info["chosen"] = best
+    return cands[best].clone(), info
+
+
+def _trial(cfg, prob: Problem, start: Similarity, code0: torch.Tensor) -> float:
+    """The fit's own loss from ``code0`` at ``start``, the mean over the last half of
+    ``start_trial_steps`` steps (the same seeded rays for every trial, apart from the fit's
+    own stream), as tied headings are judged. On ten table chairs the loss over steps 5-10
+    picked the best of four starts where the IoU before any step, or after 30-200 steps, did
+    not (docs/reconstruction.md, "Start trials")."""
+    code, sim = _params(start, code0, cfg)
+    rng = np.random.default_rng(cfg.seed)
+    n = cfg.optim.start_trial_steps
+    losses = probe_steps(cfg, _optimizer(cfg, code, sim), lambda: prob.loss(code, sim, *prob.sample(rng))[0], n)
+    return float(np.mean(losses[n // 2:]))
 
 
 # Align scores its headings with the prior's mean shape in 8 small views; where the object
@@ -520,11 +546,11 @@ def heading_summary(headings: dict | None) -> dict:
             "headings_tried": len(headings["headings_deg"])}
 
 
-def probe_steps(cfg, opt, step_loss) -> list[float]:
-    """HEADING_STEPS steps of ``opt`` on ``step_loss()`` (a fresh loss each call) under the
-    fit's schedule; their losses (a ``probe`` for ``choose_heading``)."""
+def probe_steps(cfg, opt, step_loss, steps: int = HEADING_STEPS) -> list[float]:
+    """``steps`` steps of ``opt`` on ``step_loss()`` (a fresh loss each call) under the fit's
+    schedule; their losses (a ``probe`` for ``choose_heading``, a start's ``_trial``)."""
     losses = []
-    for it in range(HEADING_STEPS):
+    for it in range(steps):
         _set_lr(cfg, opt, it)
         loss = step_loss()
         opt.zero_grad()
@@ -577,7 +603,7 @@ def _optimize(cfg, workdir: Path, key: str, progress) -> dict:
     if ckpt is None:
         init, headings = choose_heading(cfg, init, prob.masks is not None, _probe(cfg, prob, init), progress)
         rng = np.random.default_rng(cfg.seed)
-        start_code, start = _start_code(cfg, prob, init)
+        start_code, start = _start_code(cfg, prob, init, progress)
         code0, restart_scores = _restarts(cfg, prob, init, rng, start_code)
         code, sim = _params(init.sim, code0, cfg)
         delta = _camera_delta(cfg, prob.cams.B, prob.dev)
