@@ -318,16 +318,25 @@ def test_code_warmup_ramps_only_the_code_rate():
             assert opt.param_groups[1]["lr"] == pytest.approx(0.003 * k)
 
 
-def test_start_code_is_the_best_candidate_by_iou(scene, tmp_path):
-    src, prior = scene
+def _fit_with_codes(src, tmp_path, others, *extra) -> tuple[torch.Tensor, list[str], dict]:
+    """A 2-step fit of ``src`` with the small sphere prior holding training codes made from
+    its code by ``others(code, generator)`` [N, L]; (the codes, the run's arguments, its
+    result.json)."""
     dec, code = _fitted_small_decoder()
-    gen = torch.Generator().manual_seed(1)
-    codes = torch.cat([code[None], torch.randn(5, code.numel(), generator=gen)])  # the sphere's code and 5 others
+    codes = others(code, torch.Generator().manual_seed(1))
     dec.save(tmp_path / "prior", codes=codes)
     work = tmp_path / "work"
-    r = _cli(src, f"prior_dir={tmp_path / 'prior'}", f"workdir={work}", *FAST, "optim.iters=2", "optim.start_candidates=3")
+    args = [f"prior_dir={tmp_path / 'prior'}", f"workdir={work}", *FAST, "optim.iters=2", "optim.start_candidates=3", *extra]
+    r = _cli(src, *args)
     assert r.returncode == 0, r.stderr[-2000:]
-    start = json.loads((work / "optim" / "result.json").read_text())["start"]
+    return codes, args, json.loads((work / "optim" / "result.json").read_text())
+
+
+def test_start_code_is_the_best_candidate_by_iou(scene, tmp_path):
+    src, prior = scene
+    # the sphere's code and 5 others
+    _, _, result = _fit_with_codes(src, tmp_path, lambda c, g: torch.cat([c[None], torch.randn(5, c.numel(), generator=g)]))
+    start = result["start"]
     rows, ious = start["training_rows"], start["val_iou"]
     assert rows[0] is None and len(set(rows[1:])) == 3 and all(0 <= i < 6 for i in rows[1:])
     assert len(ious) == 4 and start["chosen"] == int(np.argmax(ious))
@@ -345,16 +354,9 @@ def test_start_code_without_masks_is_the_candidate_of_the_lowest_warp_loss(scene
     from pipeline.stages.optimize import Problem, _params, _val_photo
 
     src, prior = scene
-    dec, code = _fitted_small_decoder()
-    gen = torch.Generator().manual_seed(1)
-    codes = torch.cat([code[None], 0.3 * torch.randn(5, code.numel(), generator=gen)])
-    dec.save(tmp_path / "prior", codes=codes)
-    work = tmp_path / "work"
-    args = [f"prior_dir={tmp_path / 'prior'}", f"workdir={work}", *FAST, "optim.iters=2", "optim.start_candidates=3",
-            "observation=photometric", "observe.masks=given"]
-    r = _cli(src, *args)
-    assert r.returncode == 0, r.stderr[-2000:]
-    start = json.loads((work / "optim" / "result.json").read_text())["start"]
+    codes, args, result = _fit_with_codes(src, tmp_path, lambda c, g: torch.cat([c[None], 0.3 * torch.randn(5, c.numel(), generator=g)]),
+                                          "observation=photometric", "observe.masks=given")
+    work, start = tmp_path / "work", result["start"]
     rows, photo, pixels = start["training_rows"], start["val_photo"], start["val_pixels"]
     assert rows[0] is None and len(photo) == len(pixels) == 4
     ok = [i for i in range(4) if i == 0 or pixels[i] >= 0.5 * pixels[0]]
@@ -383,17 +385,10 @@ def test_start_trials_fit_the_best_candidates_and_keep_the_lowest_loss(scene, tm
     from pipeline.stages.optimize import Problem, _optimizer, _params, _set_lr, tied_start
 
     src, prior = scene
-    dec, code = _fitted_small_decoder()
-    gen = torch.Generator().manual_seed(1)
-    codes = code[None] + 0.3 * torch.randn(6, code.numel(), generator=gen)  # spheres of other sizes, none the start
-    dec.save(tmp_path / "prior", codes=codes)
-    work = tmp_path / "work"
-    args = [f"prior_dir={tmp_path / 'prior'}", f"workdir={work}", *FAST, "optim.iters=2", "optim.start_candidates=3",
-            "optim.start_trials=2", "optim.start_trial_steps=4"]
-    r = _cli(src, *args)
-    assert r.returncode == 0, r.stderr[-2000:]
-    result = json.loads((work / "optim" / "result.json").read_text())
-    start = result["start"]
+    # spheres of other sizes, none of them the start
+    codes, args, result = _fit_with_codes(src, tmp_path, lambda c, g: c[None] + 0.3 * torch.randn(6, c.numel(), generator=g),
+                                          "optim.start_trials=2", "optim.start_trial_steps=4")
+    work, start = tmp_path / "work", result["start"]
     before, trials = start["val_iou"], start["trials"]
     top = sorted(range(4), key=lambda i: -before[i])[:2]
     assert trials["candidates"] == top + ([] if 0 in top else [0]) and trials["steps"] == 4
