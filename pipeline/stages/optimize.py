@@ -472,9 +472,9 @@ def _start_code(cfg, prob: Problem, init: Fit, progress=None) -> tuple[torch.Ten
 def _trial(cfg, prob: Problem, start: Similarity, code0: torch.Tensor) -> float:
     """The fit's own loss from ``code0`` at ``start``, the mean over the last half of
     ``start_trial_steps`` steps (the same seeded rays for every trial, apart from the fit's
-    own stream), as tied headings are judged. On ten table chairs the loss over steps 5-10
-    picked the best of four starts where the IoU before any step, or after 30-200 steps, did
-    not (docs/reconstruction.md, "Start trials")."""
+    own stream), as tied headings are judged. Of four starts on ten table chairs the loss over
+    steps 5-10 picked the best on 7, the IoU before any step on 4, the validation IoU after
+    30-200 steps on 2-5 (docs/reconstruction.md, "Start trials")."""
     code, sim = _params(start, code0, cfg)
     rng = np.random.default_rng(cfg.seed)
     n = cfg.optim.start_trial_steps
