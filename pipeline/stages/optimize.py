@@ -475,10 +475,8 @@ def _trial(cfg, prob: Problem, start: Similarity, code0: torch.Tensor) -> float:
     own stream), as tied headings are judged. Of four starts on ten table chairs the loss over
     steps 5-10 picked the best on 7, the IoU before any step on 4, the validation IoU after
     30-200 steps on 2-5 (docs/reconstruction.md, "Start trials")."""
-    code, sim = _params(start, code0, cfg)
-    rng = np.random.default_rng(cfg.seed)
     n = cfg.optim.start_trial_steps
-    losses = probe_steps(cfg, _optimizer(cfg, code, sim), lambda: prob.loss(code, sim, *prob.sample(rng))[0], n)
+    losses = _steps_from(cfg, prob, start, code0, np.random.default_rng(cfg.seed), n)
     return float(np.mean(losses[n // 2:]))
 
 
@@ -560,12 +558,17 @@ def probe_steps(cfg, opt, step_loss, steps: int = HEADING_STEPS) -> list[float]:
     return losses
 
 
+def _steps_from(cfg, prob: Problem, start: Similarity, code0: torch.Tensor, rng: np.random.Generator,
+                steps: int = HEADING_STEPS) -> list[float]:
+    """``steps`` steps of DIST's fit from ``code0`` at ``start`` on ``rng``'s rays, with a fresh
+    optimiser; their losses (a tied heading's probe, a start's trial)."""
+    code, sim = _params(start, code0, cfg)
+    return probe_steps(cfg, _optimizer(cfg, code, sim), lambda: prob.loss(code, sim, *prob.sample(rng))[0], steps)
+
+
 def _probe(cfg, prob: Problem, init: Fit):
     """DIST's ``probe`` for ``choose_heading``: HEADING_STEPS steps from the start code."""
-    def steps(start: Similarity, rng: np.random.Generator) -> list[float]:
-        code, sim = _params(start, init.code.to(prob.dev), cfg)
-        return probe_steps(cfg, _optimizer(cfg, code, sim), lambda: prob.loss(code, sim, *prob.sample(rng))[0])
-    return steps
+    return lambda start, rng: _steps_from(cfg, prob, start, init.code.to(prob.dev), rng)
 
 
 def _restarts(cfg, prob: Problem, init: Fit, rng: np.random.Generator, code0: torch.Tensor):
