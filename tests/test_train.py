@@ -156,6 +156,9 @@ def test_a_mesh_folder_alone_is_a_source(tmp_path):
     rep = prior_eval.evaluate(tmp_path / "out", ev, out=tmp_path / "report")
     c = rep["chamfer_x1000"]
     assert c["validation"]["n"] == 1 and c["train"]["n"] == 2 and c["test"]["n"] == 0
+    assert rep["validation_by_source"]["meshes"]["n"] == 1
+    md = (tmp_path / "report" / "report.md").read_text()
+    assert "| validation: meshes | 1 |" in md and "| meshes/box2 |" in md
 
 
 SHIPPED = sorted(p.parent.name for p in (Path(__file__).resolve().parent.parent / "models").glob("*/specs.json"))

@@ -16,7 +16,8 @@ seeds, validation meshes and evaluation settings, then reports Chamfer x1000
   the yardstick.
 
 Writes ``report.md``, ``report.json`` and ``grid.png`` (held-out ground truth beside its
-reconstruction) into the prior's folder (or ``--out``), plus the seconds to render one
+reconstruction; real validation meshes too) into the prior's folder (or ``--out``), with the
+validation figures per mesh folder (source) and per mesh, plus the seconds to render one
 128x128 frame with the ``dist`` tracer preset.
 """
 from __future__ import annotations
@@ -146,6 +147,10 @@ def evaluate(prior: str | Path, cfg: EvalConfig | None = None, cache: str | Path
         "settings": {k: getattr(cfg, k) for k in cfg.__dataclass_fields__},
         "missing_mesh_folders": missing,
         "chamfer_x1000": {k: _stats(v) for k, v in sets.items()},
+        # Real meshes come from several sources (e.g. old CAD chairs and IKEA's): a prior can
+        # gain on one and lose on the other, so each source gets its own figures.
+        "validation_by_source": {src: _stats([i for i in sets["validation"] if _source(i.name) == src])
+                                 for src in sorted({_source(i.name) for i in sets["validation"]})},
     }
     out.mkdir(parents=True, exist_ok=True)
     (out / "report.json").write_text(json.dumps(report, indent=2))
@@ -153,6 +158,11 @@ def evaluate(prior: str | Path, cfg: EvalConfig | None = None, cache: str | Path
     _grid(sets["test"][: (cfg.grid + 1) // 2] + sets["validation"][: cfg.grid // 2]
           or sets["test"][: cfg.grid], out / "grid.png")
     return report
+
+
+def _source(name: str) -> str:
+    """The mesh folder of a shape name (``ikea_chairs/stefan`` -> ``ikea_chairs``)."""
+    return name.rpartition("/")[0] or "procedural"
 
 
 def _read_log(path: Path) -> dict:
@@ -188,6 +198,15 @@ def _markdown(r: dict) -> str:
     for k, s in r["chamfer_x1000"].items():
         failed = f" ({s['failed']} without surface)" if s["failed"] else ""
         lines.append(f"| {k} | {s['n']}{failed} | {fmt(s['mean'])} | {fmt(s['median'])} |")
+    by_source = r.get("validation_by_source") or {}
+    for src, s in by_source.items():
+        lines.append(f"| validation: {src} | {s['n']} | {fmt(s['mean'])} | {fmt(s['median'])} |")
+    val = r["chamfer_x1000"]["validation"]["per_shape"]
+    if val:
+        mean_val = r["chamfer_x1000"]["mean shape (validation)"]["per_shape"]
+        lines += ["", "Real validation meshes, one by one:", "",
+                  "| mesh | reconstruction | mean shape |", "|---|---|---|"]
+        lines += [f"| {n} | {fmt(v)} | {fmt(mean_val.get(n))} |" for n, v in val.items()]
     if r["missing_mesh_folders"]:
         lines += ["", f"Mesh folders not found here (their rows are empty): {r['missing_mesh_folders']}"]
     lines += ["", "![held-out ground truth (left) and reconstruction (right)](grid.png)", ""]
