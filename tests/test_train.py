@@ -44,16 +44,20 @@ def trained(tmp_path_factory):
     return root, res
 
 
-@pytest.mark.parametrize("name", ["chair", "table", "sofa", "plane", "car"])
+@pytest.mark.parametrize("name", sorted(p.stem for p in (CONFIG_DIR / "prior").glob("*.yaml")))
 def test_committed_prior_configs_compose(name):
     cfg = compose([f"prior={name}", "out=x"])
-    assert cfg.prior.name == name and cfg.prior.source.category == name
+    assert cfg.prior.name == name and cfg.prior.source.category in ("chair", "table", "sofa", "plane", "car")
+    assert name.startswith(cfg.prior.source.category)
     lo, hi = cfg.prior.source.train_seeds
     tlo, thi = cfg.prior.source.test_seeds
     assert hi <= tlo or thi <= lo  # disjoint seed ranges
     assert thi - tlo >= 20
     if name in ("chair", "table"):
         assert cfg.prior.source.meshes and cfg.prior.source.meshes[0].validation
+    if name == "chair_real":  # real validation from both sources, at least 8 chairs
+        assert sum(len(m.validation) for m in cfg.prior.source.meshes) >= 8
+        assert all(m.validation and m.mirror for m in cfg.prior.source.meshes)
 
 
 def test_tiny_prior_trains_and_loads(trained):
