@@ -84,7 +84,7 @@ prior:
     resolution: 128
     chamfer_points: 30000
     grid: 8
-out: /work/exp/s34/runs/S1
+out: models/chair_real
 cache: ~/.cache/dist-recon/sdf_samples
 resume: true
 device: auto

@@ -67,6 +67,6 @@ prior:
     resolution: 128
     chamfer_points: 30000
     grid: 8
-out: /work/exp/tab/D
+out: models/table
 cache: ~/.cache/dist-recon/sdf_samples
 resume: true
