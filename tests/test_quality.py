@@ -1,4 +1,6 @@
 """The quality table's arithmetic: medians, ratios, and a mode that did not run."""
+from pathlib import Path
+
 import pytest
 
 from pipeline.experiments.quality import real_table, shape_counts, table
@@ -43,9 +45,31 @@ def test_real_meshes_get_rows_of_their_own():
     rows = table(runs + real, {"chair": [0.2, 0.4], "chair (real)": [1.0, 1.0]}).splitlines()[2:]
     assert rows[0].startswith("| chair | 2 | 0.300 | 0.600 | 2.00x |")
     assert rows[1].startswith("| chair (real) | 2 | 1.000 | 3.750 | 3.75x | 3.000 | 0.80x |")
-    per = real_table(runs + real, {"ikea_chairs/stefan": 1.0, "chairs/ChairArms4": 2.0}).splitlines()[2:]
+    ceil = {("chair", "ikea_chairs/stefan"): 1.0, ("chair", "chairs/ChairArms4"): 2.0}
+    per = real_table(runs + real, ceil).splitlines()[2:]
     assert per == ["| ikea_chairs/stefan | 1.000 | 1.500 | 1.50x | 3.000 | 3.00x | 0.900 |",
                    "| chairs/ChairArms4 | 2.000 | 6.000 | 3.00x | n/a | n/a | 0.900 |"]
+    # a second prior of the category: its own rows, named, against its own ceiling
+    other = [dict(r, category="chair_real", chamfer_x1000=r["chamfer_x1000"] / 2) for r in real[:1]]
+    per = real_table(runs + real + other, {**ceil, ("chair_real", "ikea_chairs/stefan"): 0.5}).splitlines()[2:]
+    assert per[0].startswith("| ikea_chairs/stefan (chair) | 1.000 | 1.500 | 1.50x |")
+    assert per[2] == "| ikea_chairs/stefan (chair_real) | 0.500 | 0.750 | 1.50x | n/a | n/a | 0.900 |"
+
+
+def test_another_prior_of_a_category_shares_its_scenes_not_its_runs(tmp_path):
+    """``--categories chair_real``: the held-out shapes are chairs (the generator's category),
+    named as in the chair prior's report, simulated into the same scene folders as ``chair``'s,
+    and reconstructed into run folders of their own."""
+    from pipeline.experiments.common import held_out
+    from pipeline.experiments.quality import _run_dir, _tag
+
+    mine, stock = held_out("chair_real", 2, tmp_path, real=False), held_out("chair", 2, tmp_path, real=False)
+    assert [(s.prior, s.category, s.name) for s in mine] == [("chair_real", "chair", "chair-10000"),
+                                                             ("chair_real", "chair", "chair-10001")]
+    assert mine[0].sim == stock[0].sim == ["shape.category=chair", "shape.seed=10000"]
+    assert _tag(mine[0], "COLMAP") == _tag(stock[0], "COLMAP") == "chair-10000-intrinsics"
+    assert _run_dir(stock[0], "COLMAP", tmp_path) == tmp_path / "runs" / "chair-10000-intrinsics"
+    assert _run_dir(mine[0], "COLMAP", tmp_path) == tmp_path / "runs" / "chair_real" / "chair-10000-intrinsics"
 
 
 def test_a_masks_variant_starts_from_the_observe_stage_and_resumes(tmp_path, monkeypatch):
@@ -124,3 +148,38 @@ def test_masks_a_failed_fit_is_tried_again_on_a_rerun(tmp_path, monkeypatch):
     ok.append(True)
     again = masks.reconstruct(res, tmp_path)
     assert calls == ["estimate", "given", "estimate"] and masks._ratio(again) == 1.0
+
+
+def test_two_priors_reaching_one_scene_at_once_simulate_it_once(tmp_path, monkeypatch):
+    """Jobs of ``chair`` and ``chair_real`` side by side on the same scene: one dist-sim, two
+    dist-recon runs into their own folders."""
+    import json
+    import threading
+    import time
+    from concurrent.futures import ThreadPoolExecutor
+
+    from pipeline.experiments import quality
+    from pipeline.experiments.common import Shape
+
+    calls, lock = [], threading.Lock()
+
+    def run(cmd, log):
+        with lock:
+            calls.append(Path(cmd[0]).name)
+        out = Path(next(a for a in cmd if a.startswith(("out=", "workdir="))).split("=", 1)[1])
+        out.mkdir(parents=True, exist_ok=True)
+        if cmd[0].endswith("dist-sim"):
+            time.sleep(0.3)  # long enough for the other job to arrive meanwhile
+            (out / "meta.json").write_text("{}")
+        else:
+            stages = {"optimize": {"mean_iou": 0.9}, "poses": {"frames_used": 40}, "ingest": {"frames": 40}}
+            (out / "report.json").write_text(json.dumps({"chamfer_x1000": 1.0, "stages": stages}))
+        return 0
+
+    monkeypatch.setattr(quality, "_run", run)
+    shapes = [Shape(p, "chair", "chair-10000", ["shape.category=chair", "shape.seed=10000"]) for p in ("chair", "chair_real")]
+    with ThreadPoolExecutor(2) as pool:
+        res = list(pool.map(lambda sh: quality.one(sh, "true cameras", tmp_path, []), shapes))
+    assert sorted(calls) == ["dist-recon", "dist-recon", "dist-sim"]
+    assert [r["category"] for r in res] == ["chair", "chair_real"] and all("error" not in r for r in res)
+    assert (tmp_path / "runs" / "chair_real" / "chair-10000-given" / "quality.json").exists()

@@ -54,9 +54,11 @@ def prior_figures(category: str) -> dict:
 
 @dataclass
 class Shape:
-    """A held-out shape: ``name`` as the prior's report names it, and how dist-sim makes it."""
+    """A held-out shape of the prior ``prior`` (``models/<prior>``; ``chair_real`` holds chairs):
+    ``name`` as the prior's report names it, and how dist-sim makes it."""
 
-    category: str
+    prior: str
+    category: str  # the shape generator's (chair, table, ...)
     name: str
     sim: list[str]
     source: object = field(default=None, repr=False)  # the priors' shape object (SDF samples)
@@ -71,8 +73,8 @@ class Shape:
         return self.name.replace("/", "-")
 
 
-def held_out(category: str, n: int, work: Path, real: bool = True) -> list[Shape]:
-    """The first ``n`` test seeds of the prior ``models/<category>`` and, with ``real``, its
+def held_out(prior: str, n: int, work: Path, real: bool = True) -> list[Shape]:
+    """The first ``n`` test seeds of the prior ``models/<prior>`` and, with ``real``, its
     real validation meshes (written once, normalised as the prior saw them, to ``work``)."""
     from omegaconf import OmegaConf
 
@@ -80,10 +82,11 @@ def held_out(category: str, n: int, work: Path, real: bool = True) -> list[Shape
     from ..priors.load import MODELS
     from ..priors.shapes import list_meshes, load_shape, make
 
-    app = OmegaConf.merge(OmegaConf.structured(TrainApp), OmegaConf.load(MODELS / category / "config.yaml"))
+    app = OmegaConf.merge(OmegaConf.structured(TrainApp), OmegaConf.load(MODELS / prior / "config.yaml"))
     src = app.prior.source
+    category = src.category  # the shape generator's: a prior's name need not be one
     lo, hi = src.test_seeds
-    out = [Shape(category, f"{category}-{s:05d}", [f"shape.category={category}", f"shape.seed={s}"],
+    out = [Shape(prior, category, f"{category}-{s:05d}", [f"shape.category={category}", f"shape.seed={s}"],
                  source=make(category, s)) for s in range(lo, hi)[:n]]
     if not real:
         return out
@@ -101,5 +104,5 @@ def held_out(category: str, n: int, work: Path, real: bool = True) -> list[Shape
 
                 path.parent.mkdir(parents=True, exist_ok=True)
                 write_mesh(path, *shape.mesh())
-            out.append(Shape(category, shape.name, [f"shape.mesh={path}", f"shape.category={category}"], shape))
+            out.append(Shape(prior, category, shape.name, [f"shape.mesh={path}", f"shape.category={category}"], shape))
     return out

@@ -3,7 +3,8 @@
     python -m pipeline.experiments.quality [--categories chair plane car] [--n 10 5 5] [--out docs/quality]
                                [--work outputs/quality] [-- dist-recon overrides ...]
 
-For each category, the first ``--n`` held-out seeds of its prior (``models/<cat>/config.yaml``,
+For each prior named in ``--categories`` (a category's own, ``chair``, or another prior of it,
+``chair_real``), the first ``--n`` held-out seeds (``models/<prior>/config.yaml``,
 ``source.test_seeds``: shapes the prior never saw) and, with ``--real``, its real validation
 meshes (``source.meshes[].validation``: real CAD meshes it never trained on, normalised as it
 saw them) are simulated as ``--scene`` scenes
@@ -12,9 +13,11 @@ a textured ground plane; plain ``pmo`` gives COLMAP too little to register) and
 reconstructed twice by ``dist-recon``: with the true cameras given, and with the cameras
 hidden (intrinsics only) so that COLMAP finds the poses. Both modes see the same images.
 Reported per category: the median Chamfer x1000 of each mode, the median seconds per video, and, as the ceiling, the prior's own median for the
-same shapes reconstructed from dense SDF samples (``models/<cat>/report.json``).
+same shapes reconstructed from dense SDF samples (``models/<prior>/report.json``).
 
-Runs go to ``--work`` and are resumable (finished stages are skipped); the table goes to
+Runs go to ``--work`` and are resumable (finished stages are skipped); two priors of one
+category share the scenes there and keep their runs apart (``runs/<tag>`` for the category's
+own prior, ``runs/<prior>/<tag>`` for another). The table goes to
 ``<out>.md`` and every figure to ``<out>.json``.
 """
 from __future__ import annotations
@@ -22,7 +25,9 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+import threading
 import time
+from collections import defaultdict
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -30,6 +35,9 @@ from ..formats import read_report
 from .common import Shape, fmt as _f, held_out, median as _median, prior_figures, run_logged as _run, split_overrides, tool as _bin
 
 MODES = {"true cameras": "given", "COLMAP": "intrinsics"}  # mode -> the scene's cameras setting
+# One lock per scene: two priors of a category (chair, chair_real) in one run share each
+# scene, and their jobs may reach it at once; the second waits for the first's simulation.
+_SCENE_LOCKS: defaultdict[str, threading.Lock] = defaultdict(threading.Lock)
 
 
 def _tag(shape: Shape, mode: str) -> str:
@@ -38,28 +46,37 @@ def _tag(shape: Shape, mode: str) -> str:
     return f"{shape.tag}-{MODES[mode]}"
 
 
+def _run_dir(shape: Shape, mode: str, work: Path) -> Path:
+    """A run's work folder: ``runs/<tag>`` for the category's own prior, ``runs/<prior>/<tag>``
+    for another prior of the category (``chair_real``), which shares the scene."""
+    sub = () if shape.prior == shape.category else (shape.prior,)
+    return work.joinpath("runs", *sub, _tag(shape, mode))
+
+
 def one(shape: Shape, mode: str, work: Path, overrides: list[str], scene_name: str = "pmo_ground") -> dict:
     """Simulate (once) and reconstruct one scene; the figures of its report.json."""
-    tag, category = _tag(shape, mode), shape.category
-    scene, run = work / "scenes" / tag, work / "runs" / tag
+    tag, prior = _tag(shape, mode), shape.prior
+    scene, run = work / "scenes" / tag, _run_dir(shape, mode, work)
     done = run / "quality.json"
     if done.exists():
         return json.loads(done.read_text())
-    if not (scene / "meta.json").exists():
-        scene.parent.mkdir(parents=True, exist_ok=True)
-        rc = _run([_bin("dist-sim"), f"scene={scene_name}", f"out={scene}", *shape.sim,
-                   f"scene.cameras={MODES[mode]}"], work / "scenes" / f"{tag}.log")
-        if rc:
-            return {"run": tag, "error": f"dist-sim exited {rc} (see {work / 'scenes' / f'{tag}.log'})"}
+    with _SCENE_LOCKS[str(scene)]:
+        if not (scene / "meta.json").exists():
+            scene.parent.mkdir(parents=True, exist_ok=True)
+            rc = _run([_bin("dist-sim"), f"scene={scene_name}", f"out={scene}", *shape.sim,
+                       f"scene.cameras={MODES[mode]}"], work / "scenes" / f"{tag}.log")
+            if rc:
+                return {"run": tag, "error": f"dist-sim exited {rc} (see {work / 'scenes' / f'{tag}.log'})"}
     run.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    rc = _run([_bin("dist-recon"), str(scene), f"prior={category}", f"workdir={run}", *overrides],
+    rc = _run([_bin("dist-recon"), str(scene), f"prior={prior}", f"workdir={run}", *overrides],
               run / "dist-recon.log")
     seconds = time.perf_counter() - t0
     if rc:
         return {"run": tag, "error": f"dist-recon exited {rc} (see {run / 'dist-recon.log'})", "seconds": seconds}
     rep = read_report(run)
-    res = {"run": tag, "category": category, "shape": shape.name, "real": shape.real,
+    # "category" holds the prior's name (the table's row), the category itself for its own prior
+    res = {"run": tag, "category": prior, "shape": shape.name, "real": shape.real,
            "mode": mode, "seconds": round(seconds, 1),
            "chamfer_x1000": rep["chamfer_x1000"], "camera_centre_rmse_relative": rep.get("camera_centre_rmse_relative"),
            "mean_iou": rep["stages"]["optimize"].get("mean_iou"),
@@ -95,22 +112,25 @@ def table(results: list[dict], ceilings: dict[str, list[float]]) -> str:
     return "\n".join(lines)
 
 
-def real_table(results: list[dict], ceiling_of: dict[str, float]) -> str:
-    """One row per real mesh: its ceiling (``ceiling_of``, by shape name), each mode's Chamfer
-    and the ratio to the ceiling (the targets: median ratio <= 1.3x, none above 3x)."""
+def real_table(results: list[dict], ceiling_of: dict[tuple[str, str], float]) -> str:
+    """One row per real mesh and prior: its ceiling (``ceiling_of``, by (prior, shape name)), each
+    mode's Chamfer and the ratio to the ceiling (the targets: median ratio <= 1.3x, none above 3x).
+    A row names its prior when the runs hold more than one."""
     f = _f
     real = [r for r in results if r.get("real")]
     if not real:
         return ""
     lines = ["| shape | ceiling (dense SDF) | true cameras | ratio | COLMAP | ratio | mean IoU (true) |",
              "|---" * 7 + "|"]
-    for name in dict.fromkeys(r["shape"] for r in real):
-        by = {r["mode"]: r for r in real if r["shape"] == name}
-        ceil = ceiling_of.get(name)
+    keys = list(dict.fromkeys((r["category"], r["shape"]) for r in real))
+    several = len({k[0] for k in keys}) > 1
+    for key in keys:
+        by = {r["mode"]: r for r in real if (r["category"], r["shape"]) == key}
+        ceil = ceiling_of.get(key)
         cell = lambda m: by[m]["chamfer_x1000"] if m in by else None  # noqa: E731
         rat = lambda v: f"{v / ceil:.2f}x" if v is not None and ceil else "n/a"  # noqa: E731
-        lines.append(f"| {name} | {f(ceil)} | {f(cell('true cameras'))} | {rat(cell('true cameras'))} | "
-                     f"{f(cell('COLMAP'))} | {rat(cell('COLMAP'))} | "
+        lines.append(f"| {key[1]}{f' ({key[0]})' if several else ''} | {f(ceil)} | {f(cell('true cameras'))} | "
+                     f"{rat(cell('true cameras'))} | {f(cell('COLMAP'))} | {rat(cell('COLMAP'))} | "
                      f"{f(by.get('true cameras', {}).get('mean_iou'))} |")
     return "\n".join(lines)
 
@@ -150,7 +170,7 @@ def main(argv: list[str] | None = None) -> None:
     results = []
     with Bars(transient=False) as bars, ThreadPoolExecutor(max(1, a.jobs)) as pool:
         if a.report_only:  # shapes finished in every mode only, so the modes compare like with like
-            jobs = [j for j in jobs if all((work / "runs" / _tag(j[0], m) / "quality.json").exists() for m in a.modes)]
+            jobs = [j for j in jobs if all((_run_dir(j[0], m, work) / "quality.json").exists() for m in a.modes)]
         futures = [pool.submit(one, *j, work, overrides, a.scene) for j in jobs]
         for fut in futures:  # in submission order, so the table's order does not depend on timing
             r = fut.result()
@@ -162,11 +182,11 @@ def main(argv: list[str] | None = None) -> None:
     # the ceiling (the prior's dense-sample fit, its report.json) over the shapes that ran,
     # one row per category and source
     fits = {cat: prior_figures(cat)["ceiling"] for cat in a.categories}
-    ran = {j[0].name: j[0] for j in jobs}
-    ceiling_of = {n: fits[sh.category][n] for n, sh in ran.items() if n in fits[sh.category]}
+    ran = {(j[0].prior, j[0].name): j[0] for j in jobs}
+    ceiling_of = {k: fits[sh.prior][k[1]] for k, sh in ran.items() if k[1] in fits[sh.prior]}
     ceilings: dict[str, list[float]] = {}
-    for n, sh in ran.items():
-        ceilings.setdefault(_group(sh.category, sh.real), []).extend([ceiling_of[n]] if n in ceiling_of else [])
+    for k, sh in ran.items():
+        ceilings.setdefault(_group(sh.prior, sh.real), []).extend([ceiling_of[k]] if k in ceiling_of else [])
     md = table(results, ceilings)
     if (per := real_table(results, ceiling_of)):
         md += "\n\nReal validation meshes, one by one:\n\n" + per

@@ -204,16 +204,16 @@ def method_keys(base: list[str], methods: dict[str, list[str]], overrides: list[
 
 def sparse_scene(shape: Shape, work: Path, levels: list[str], overrides: list[str], sim: list[str],
                  known: dict | None = None) -> list[dict]:
-    have = (known or {}).get((shape.category, shape.name), [])
+    have = (known or {}).get((shape.prior, shape.name), [])
     if {(r["method"], r["level"]) for r in have} >= {(m, lv) for m in ("deepsdf", "dist", "dist_mask") for lv in levels}:
         return [r for r in have if r["level"] in levels or r["method"] in ("ceiling", "mean_shape")]
-    scene = work / "scenes" / shape.category / shape.tag
-    log = work / "logs" / f"{shape.category}-{shape.tag}.log"
+    scene = work / "scenes" / shape.prior / shape.tag
+    log = work / "logs" / f"{shape.prior}-{shape.tag}.log"
     simulate(shape, scene, "sparse_depth", ["scene.params.depth_sparsity.keep=dense", *sim], log)
     keep = "observe.depth_keep=" + ",".join(levels)
-    fixed = [f"prior={shape.category}", "threads=1", *overrides]
+    fixed = [f"prior={shape.prior}", "threads=1", *overrides]
     rows = []
-    runs = work / "runs" / shape.category / shape.tag
+    runs = work / "runs" / shape.prior / shape.tag
     for method, sweeps, base in (("dist", ["observation=depth,silhouette_depth", keep], SPARSE_DIST),
                                  ("deepsdf", [keep], SPARSE_DEEPSDF)):
         n = len(levels) * (2 if method == "dist" else 1)
@@ -221,14 +221,14 @@ def sparse_scene(shape: Shape, work: Path, levels: list[str], overrides: list[st
             rep = json.loads((job / "report.json").read_text())
             st = rep["settings"]
             name = method if method == "deepsdf" else ("dist" if st["observe"]["masks"] == "none" else "dist_mask")
-            rows.append({"category": shape.category, "shape": shape.name, "method": name,
+            rows.append({"category": shape.prior, "shape": shape.name, "method": name,
                          "level": str(st["observe"]["depth_keep"]), "chamfer_x1000": rep["chamfer_x1000"],
                          "seconds": job_seconds(job), "run": str(job)})
-    prior = prior_figures(shape.category)
+    prior = prior_figures(shape.prior)
     for m in ("ceiling", "mean_shape"):
-        rows.append({"category": shape.category, "shape": shape.name, "method": m, "level": "dense",
+        rows.append({"category": shape.prior, "shape": shape.name, "method": m, "level": "dense",
                      "chamfer_x1000": prior[m].get(shape.name), "seconds": prior["seconds"] if m == "ceiling" else 0.0,
-                     "run": f"models/{shape.category}/report.json"})
+                     "run": f"models/{shape.prior}/report.json"})
     return rows
 
 
@@ -297,14 +297,14 @@ def fixed_shape(shape: Shape, scene: Path, work: Path) -> dict:
     from ..priors.fit import name_seed, reconstruct
     from ..priors.load import decoder_mesh, load_prior
 
-    path, once = scene / "fixed_shape.json", work / "fixed_shapes" / f"{shape.category}-{shape.tag}.json"
+    path, once = scene / "fixed_shape.json", work / "fixed_shapes" / f"{shape.prior}-{shape.tag}.json"
     if not path.exists() and once.exists():  # fitted for this shape's scene at another noise
         doc = read_json(once)
         write_json(path, {**doc, "sim3": read_similarity(scene / "gt" / "sim3.json").to_dict()})
     if path.exists():
         return read_json(path)
     t0 = time.perf_counter()
-    dec = load_prior(shape.category)
+    dec = load_prior(shape.prior)
     pos, neg = sdf_samples.load(sdf_samples.cached(shape.source, sdf_samples.SamplingConfig(n=100000, seed=1),
                                                    work / "sdf_samples"))
     cfg = EvalConfig(iters=400, samples_per_iter=4000)
@@ -322,25 +322,25 @@ def fixed_shape(shape: Shape, scene: Path, work: Path) -> dict:
 
 def camera_scene(shape: Shape, noise: float, work: Path, overrides: list[str], sim: list[str],
                  known: dict | None = None) -> list[dict]:
-    have = [r for r in (known or {}).get((shape.category, shape.name), []) if r["noise_deg"] == noise]
+    have = [r for r in (known or {}).get((shape.prior, shape.name), []) if r["noise_deg"] == noise]
     if {r["observation"] for r in have} >= set(OBSERVATIONS):
         return have
-    scene = work / "scenes" / shape.category / f"{shape.tag}-noise{noise:g}"
-    log = work / "logs" / f"{shape.category}-{shape.tag}-noise{noise:g}.log"
+    scene = work / "scenes" / shape.prior / f"{shape.tag}-noise{noise:g}"
+    log = work / "logs" / f"{shape.prior}-{shape.tag}-noise{noise:g}.log"
     simulate(shape, scene, "camera", [f"scene.params.pose_noise.rotation_deg={noise}",
                                       f"scene.params.pose_noise.translation={0.01 * noise}",
                                       f"scene.seed={zlib.crc32(shape.name.encode()) % 10000}", *sim], log)
     fixed = fixed_shape(shape, scene, work)
     rows = []
-    runs = work / "runs" / shape.category / f"{shape.tag}-noise{noise:g}"
+    runs = work / "runs" / shape.prior / f"{shape.tag}-noise{noise:g}"
     jobs = sweep(scene, runs, ["observation=" + ",".join(OBSERVATIONS)],
-                 CAMERA_FIT + [f"prior={shape.category}", "threads=1", *overrides], len(OBSERVATIONS), log)
+                 CAMERA_FIT + [f"prior={shape.prior}", "threads=1", *overrides], len(OBSERVATIONS), log)
     for job in jobs:
         rep = json.loads((job / "report.json").read_text())
         cams = rep["cameras"]
         obs = next(o for o in OBSERVATIONS if job.name == f"observation={o}")
         for i, name in enumerate(cams["names"]):
-            rows.append({"category": shape.category, "shape": shape.name, "observation": obs, "noise_deg": noise,
+            rows.append({"category": shape.prior, "shape": shape.name, "observation": obs, "noise_deg": noise,
                          "camera": name, **{k: round(cams[k][i], 5) for k in ("rot_err_before", "rot_err_after",
                                                                               "trans_err_before", "trans_err_after")},
                          "seconds": round(job_seconds(job) / len(cams["names"]), 2), "run": str(job),
@@ -409,12 +409,12 @@ def single_run(scene: Path, workdir: Path, overrides: list[str], log: Path) -> P
 def video_scene(shape: Shape, work: Path, methods: dict[str, list[str]], colmap: list[str], overrides: list[str],
                 sim: list[str], known: dict | None = None) -> list[dict]:
     want = {(m, "true") for m in methods} | {(m, "colmap") for m in colmap}
-    have = {(r["method"], r["cameras"]): r for r in (known or {}).get((shape.category, shape.name), [])}
+    have = {(r["method"], r["cameras"]): r for r in (known or {}).get((shape.prior, shape.name), [])}
     if set(have) >= want:
         return [r for k, r in have.items() if k in want or r["method"] == "ceiling"]
-    log = work / "logs" / f"{shape.category}-{shape.tag}.log"
-    scenes = {"true": work / "scenes" / shape.category / shape.tag,
-              "colmap": work / "scenes" / shape.category / f"{shape.tag}-ground"}
+    log = work / "logs" / f"{shape.prior}-{shape.tag}.log"
+    scenes = {"true": work / "scenes" / shape.prior / shape.tag,
+              "colmap": work / "scenes" / shape.prior / f"{shape.tag}-ground"}
     missing = {cams for _, cams in want - set(have)}  # the scenes a cell still needs
     if "true" in missing:
         simulate(shape, scenes["true"], "pmo", sim, log)
@@ -426,16 +426,16 @@ def video_scene(shape: Shape, work: Path, methods: dict[str, list[str]], colmap:
             if (m, cams) in have:  # recorded with this method's settings: kept, not run again
                 rows.append(have[(m, cams)])
                 continue
-            job = single_run(scenes[cams], work / "runs" / shape.category / shape.tag / f"{m}-{cams}",
-                             [f"prior={shape.category}", "threads=1", *VIDEO_BASE, *VIDEO_METHODS[m], *overrides], log)
+            job = single_run(scenes[cams], work / "runs" / shape.prior / shape.tag / f"{m}-{cams}",
+                             [f"prior={shape.prior}", "threads=1", *VIDEO_BASE, *VIDEO_METHODS[m], *overrides], log)
             rep = json.loads((job / "report.json").read_text())
-            rows.append({"category": shape.category, "shape": shape.name, "method": m, "cameras": cams,
+            rows.append({"category": shape.prior, "shape": shape.name, "method": m, "cameras": cams,
                          "chamfer_x1000": rep["chamfer_x1000"], "chamfer_acc": rep.get("chamfer_acc_x1000"),
                          "chamfer_comp": rep.get("chamfer_comp_x1000"), "seconds": job_seconds(job), "run": str(job)})
-    prior = prior_figures(shape.category)
-    rows.append({"category": shape.category, "shape": shape.name, "method": "ceiling", "cameras": "true",
+    prior = prior_figures(shape.prior)
+    rows.append({"category": shape.prior, "shape": shape.name, "method": "ceiling", "cameras": "true",
                  "chamfer_x1000": prior["ceiling"].get(shape.name), "chamfer_acc": None, "chamfer_comp": None,
-                 "seconds": prior["seconds"], "run": f"models/{shape.category}/report.json"})
+                 "seconds": prior["seconds"], "run": f"models/{shape.prior}/report.json"})
     return rows
 
 
@@ -521,7 +521,7 @@ def run_video(a, overrides: list[str], cmd: str) -> list[str]:
     known = recorded(Path(a.out), "video", key, mkeys)
     per = [held_out(cat, 1 if a.quick else a.n, work, real=False) for cat in cats]
     jobs = [(s, work, methods, colmap, overrides, a.sim, known) for s in _interleaved(per)]
-    ours = {(j[0].category, j[0].name) for j in jobs}
+    ours = {(j[0].prior, j[0].name) for j in jobs}
     others = [r for k, rs in known.items() if k not in ours for r in rs]
 
     def write(rows, errors):
@@ -579,7 +579,7 @@ def run_sparse(a, overrides: list[str], cmd: str) -> list[str]:
     known = recorded(Path(a.out), "sparse_depth", key)
     per = [held_out(cat, 3 if a.quick else a.n, work, real=not a.quick) for cat in a.categories or CATEGORIES if cat in CATEGORIES]
     jobs = [(s, work, levels, overrides, a.sim, known) for s in _interleaved(per)]
-    ours = {(j[0].category, j[0].name) for j in jobs}
+    ours = {(j[0].prior, j[0].name) for j in jobs}
     others = [r for k, rs in known.items() if k not in ours for r in rs]  # kept: shapes this run does not touch
 
     def write(rows, errors):
@@ -598,7 +598,7 @@ def run_camera(a, overrides: list[str], cmd: str) -> list[str]:
     known = recorded(Path(a.out), "camera", key)
     per = [held_out(cat, 3 if a.quick else a.n_camera, work, real=False) for cat in a.categories or CATEGORIES if cat in CATEGORIES]
     jobs = [(s, n, work, overrides, a.sim, known) for s in _interleaved(per) for n in noises]
-    ours = {(j[0].category, j[0].name) for j in jobs}
+    ours = {(j[0].prior, j[0].name) for j in jobs}
     others = [r for k, rs in known.items() if k not in ours for r in rs]  # kept: shapes this run does not touch
 
     def write(rows, errors):
