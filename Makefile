@@ -43,9 +43,10 @@ demo: setup
 demo-nomask: setup
 	$(VENV)/bin/dist-recon examples/demo observe.masks=estimate workdir=outputs/demo-nomask
 
-# The pipeline's quality table (README): pmo_ground scenes of held-out shapes, true cameras and COLMAP.
+# The pipeline's quality table (README): pmo_ground scenes of held-out shapes and of the priors'
+# real validation meshes, true cameras and COLMAP.
 quality: setup
-	$(PY) -m pipeline.experiments.quality --categories chair plane car --n 10 5 5 --out docs/quality
+	$(PY) -m pipeline.experiments.quality --categories chair plane car --n 10 5 5 --real --out docs/quality
 
 # What accuracy costs in time in the fit (docs/reconstruction.md): the demo's Chamfer against
 # its steps and rays a view, two seeds a cell, every cell from the same align; resumable.
