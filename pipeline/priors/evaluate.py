@@ -177,8 +177,10 @@ def _read_log(path: Path) -> dict:
 
 def _markdown(r: dict) -> str:
     net = r["decoder"]["NetworkSpecs"]
+    name = Path(r["prior"]).name  # the folder's name: chair_real is a prior of the category chair
+    title = f"`{name}`" if name == r["category"] else f"`{name}` ({r['category']})"
     lines = [
-        f"# Prior `{r['category']}`: quality report",
+        f"# Prior {title}: quality report",
         "",
         f"Decoder {len(net['dims'])}x{net['dims'][0]}, code {r['decoder']['CodeLength']}, "
         f"{r['parameters']:,} parameters, {r['shipped_mb']} MB shipped (specs, latest parameters "
