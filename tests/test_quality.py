@@ -183,3 +183,46 @@ def test_two_priors_reaching_one_scene_at_once_simulate_it_once(tmp_path, monkey
     assert sorted(calls) == ["dist-recon", "dist-recon", "dist-sim"]
     assert [r["category"] for r in res] == ["chair", "chair_real"] and all("error" not in r for r in res)
     assert (tmp_path / "runs" / "chair_real" / "chair-10000-given" / "quality.json").exists()
+
+
+def test_a_prior_folder_runs_by_prior_dir_and_is_named_by_its_folder(tmp_path, monkeypatch):
+    """``--categories runs/mine`` (a dist-train folder): its config and report are read from the
+    folder, dist-recon gets ``prior_dir=<the folder, absolute>`` (a shipped name keeps
+    ``prior=<name>``), and its runs and table rows carry the folder's name."""
+    import json
+    import shutil
+
+    from pipeline.experiments import quality
+    from pipeline.experiments.common import held_out, prior_figures
+    from pipeline.priors.load import MODELS
+
+    folder = tmp_path / "priors" / "mine"
+    shutil.copytree(MODELS / "chair_real", folder)
+    rep = json.loads((folder / "report.json").read_text())
+    rep["chamfer_x1000"]["test"]["per_shape"]["chair-10000"] = 0.125  # so its figures are told from chair_real's
+    (folder / "report.json").write_text(json.dumps(rep))
+    assert prior_figures(str(folder))["ceiling"]["chair-10000"] == 0.125
+    mine = held_out(str(folder), 1, tmp_path, real=False)[0]
+    stock = held_out("chair_real", 1, tmp_path, real=False)[0]
+    assert (mine.prior_name, mine.category, mine.name) == ("mine", "chair", "chair-10000")
+    assert mine.prior_override() == f"prior_dir={folder.resolve()}" and stock.prior_override() == "prior=chair_real"
+
+    cmds = []
+
+    def run(cmd, log):
+        cmds.append(cmd)
+        out = Path(next(a for a in cmd if a.startswith(("out=", "workdir="))).split("=", 1)[1])
+        out.mkdir(parents=True, exist_ok=True)
+        if Path(cmd[0]).name == "dist-sim":
+            (out / "meta.json").write_text("{}")
+        else:
+            stages = {"optimize": {"mean_iou": 0.9}, "poses": {"frames_used": 40}, "ingest": {"frames": 40}}
+            (out / "report.json").write_text(json.dumps({"chamfer_x1000": 0.25, "stages": stages}))
+        return 0
+
+    monkeypatch.setattr(quality, "_run", run)
+    r = quality.one(mine, "true cameras", tmp_path / "work", [])
+    recon = next(c for c in cmds if Path(c[0]).name == "dist-recon")
+    assert f"prior_dir={folder.resolve()}" in recon and not any(a.startswith("prior=") for a in recon)
+    assert r["category"] == "mine"
+    assert (tmp_path / "work" / "runs" / "mine" / "chair-10000-given" / "quality.json").exists()

@@ -40,12 +40,13 @@ def fmt(v, d: int = 3) -> str:
     return "n/a" if v is None else f"{v:.{d}f}"
 
 
-def prior_figures(category: str) -> dict:
-    """The prior's own evaluation per shape name: its dense-SDF fit (``ceiling``), code 0
-    (``mean_shape``), test and validation shapes alike, and its seconds per fit."""
-    from ..priors.load import MODELS
+def prior_figures(prior: str) -> dict:
+    """The prior's own evaluation per shape name (``prior``: a shipped prior's name or a prior
+    folder with its ``report.json``): its dense-SDF fit (``ceiling``), code 0 (``mean_shape``),
+    test and validation shapes alike, and its seconds per fit."""
+    from ..priors.load import prior_path
 
-    rep = json.loads((MODELS / category / "report.json").read_text())
+    rep = json.loads((prior_path(prior) / "report.json").read_text())
     c = rep["chamfer_x1000"]
     return {"ceiling": {**c["test"]["per_shape"], **c.get("validation", {}).get("per_shape", {})},
             "mean_shape": {**c["mean shape"]["per_shape"], **c.get("mean shape (validation)", {}).get("per_shape", {})},
@@ -54,14 +55,29 @@ def prior_figures(category: str) -> dict:
 
 @dataclass
 class Shape:
-    """A held-out shape of the prior ``prior`` (``models/<prior>``; ``chair_real`` holds chairs):
-    ``name`` as the prior's report names it, and how dist-sim makes it."""
+    """A held-out shape of the prior ``prior`` (a shipped prior's name, ``models/<prior>``, or a
+    prior folder; ``chair_real`` holds chairs): ``name`` as the prior's report names it, and how
+    dist-sim makes it."""
 
     prior: str
     category: str  # the shape generator's (chair, table, ...)
     name: str
     sim: list[str]
     source: object = field(default=None, repr=False)  # the priors' shape object (SDF samples)
+
+    @property
+    def prior_name(self) -> str:
+        """The prior's name in tables and run folders: a folder's own name (``runs/table5``: ``table5``)."""
+        return Path(self.prior).name
+
+    def prior_override(self) -> str:
+        """The dist-recon override that picks the prior: ``prior=<name>`` for a shipped one,
+        ``prior_dir=<folder>`` (absolute: runs start elsewhere) for any other."""
+        from ..priors.load import MODELS, prior_path
+
+        p = prior_path(self.prior)
+        shipped = p.parent == MODELS and p.name == self.prior  # a name, not a path that leads there
+        return f"prior={self.prior}" if shipped else f"prior_dir={p.resolve()}"
 
     @property
     def real(self) -> bool:
@@ -74,15 +90,16 @@ class Shape:
 
 
 def held_out(prior: str, n: int, work: Path, real: bool = True) -> list[Shape]:
-    """The first ``n`` test seeds of the prior ``models/<prior>`` and, with ``real``, its
-    real validation meshes (written once, normalised as the prior saw them, to ``work``)."""
+    """The first ``n`` test seeds of the prior ``prior`` (a shipped name or a prior folder: its
+    ``config.yaml``) and, with ``real``, its real validation meshes (written once, normalised as
+    the prior saw them, to ``work``)."""
     from omegaconf import OmegaConf
 
     from ..priors.config import TrainApp, mesh_folder
-    from ..priors.load import MODELS
+    from ..priors.load import prior_path
     from ..priors.shapes import list_meshes, load_shape, make
 
-    app = OmegaConf.merge(OmegaConf.structured(TrainApp), OmegaConf.load(MODELS / prior / "config.yaml"))
+    app = OmegaConf.merge(OmegaConf.structured(TrainApp), OmegaConf.load(prior_path(prior) / "config.yaml"))
     src = app.prior.source
     category = src.category  # the shape generator's: a prior's name need not be one
     lo, hi = src.test_seeds

@@ -3,8 +3,9 @@
     python -m pipeline.experiments.quality [--categories chair plane car] [--n 10 5 5] [--out docs/quality]
                                [--work outputs/quality] [-- dist-recon overrides ...]
 
-For each prior named in ``--categories`` (a category's own, ``chair``, or another prior of it,
-``chair_real``), the first ``--n`` held-out seeds (``models/<prior>/config.yaml``,
+For each prior named in ``--categories`` (a category's own, ``chair``, another prior of it,
+``chair_real``, or a prior folder from ``dist-train`` with its ``report.json``, named in the
+table by the folder's name), the first ``--n`` held-out seeds (``<prior>/config.yaml``,
 ``source.test_seeds``: shapes the prior never saw) and, with ``--real``, its real validation
 meshes (``source.meshes[].validation``: real CAD meshes it never trained on, normalised as it
 saw them) are simulated as ``--scene`` scenes
@@ -13,7 +14,7 @@ a textured ground plane; plain ``pmo`` gives COLMAP too little to register) and
 reconstructed twice by ``dist-recon``: with the true cameras given, and with the cameras
 hidden (intrinsics only) so that COLMAP finds the poses. Both modes see the same images.
 Reported per category: the median Chamfer x1000 of each mode, the median seconds per video, and, as the ceiling, the prior's own median for the
-same shapes reconstructed from dense SDF samples (``models/<prior>/report.json``).
+same shapes reconstructed from dense SDF samples (``<prior>/report.json``).
 
 Runs go to ``--work`` and are resumable (finished stages are skipped); two priors of one
 category share the scenes there and keep their runs apart (``runs/<tag>`` for the category's
@@ -49,13 +50,13 @@ def _tag(shape: Shape, mode: str) -> str:
 def _run_dir(shape: Shape, mode: str, work: Path) -> Path:
     """A run's work folder: ``runs/<tag>`` for the category's own prior, ``runs/<prior>/<tag>``
     for another prior of the category (``chair_real``), which shares the scene."""
-    sub = () if shape.prior == shape.category else (shape.prior,)
+    sub = () if shape.prior == shape.category else (shape.prior_name,)
     return work.joinpath("runs", *sub, _tag(shape, mode))
 
 
 def one(shape: Shape, mode: str, work: Path, overrides: list[str], scene_name: str = "pmo_ground") -> dict:
     """Simulate (once) and reconstruct one scene; the figures of its report.json."""
-    tag, prior = _tag(shape, mode), shape.prior
+    tag, prior = _tag(shape, mode), shape.prior_name
     scene, run = work / "scenes" / tag, _run_dir(shape, mode, work)
     done = run / "quality.json"
     if done.exists():
@@ -69,7 +70,7 @@ def one(shape: Shape, mode: str, work: Path, overrides: list[str], scene_name: s
                 return {"run": tag, "error": f"dist-sim exited {rc} (see {work / 'scenes' / f'{tag}.log'})"}
     run.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    rc = _run([_bin("dist-recon"), str(scene), f"prior={prior}", f"workdir={run}", *overrides],
+    rc = _run([_bin("dist-recon"), str(scene), shape.prior_override(), f"workdir={run}", *overrides],
               run / "dist-recon.log")
     seconds = time.perf_counter() - t0
     if rc:
@@ -182,11 +183,11 @@ def main(argv: list[str] | None = None) -> None:
     # the ceiling (the prior's dense-sample fit, its report.json) over the shapes that ran,
     # one row per category and source
     fits = {cat: prior_figures(cat)["ceiling"] for cat in a.categories}
-    ran = {(j[0].prior, j[0].name): j[0] for j in jobs}
+    ran = {(j[0].prior_name, j[0].name): j[0] for j in jobs}  # keyed as the results name them
     ceiling_of = {k: fits[sh.prior][k[1]] for k, sh in ran.items() if k[1] in fits[sh.prior]}
     ceilings: dict[str, list[float]] = {}
     for k, sh in ran.items():
-        ceilings.setdefault(_group(sh.prior, sh.real), []).extend([ceiling_of[k]] if k in ceiling_of else [])
+        ceilings.setdefault(_group(sh.prior_name, sh.real), []).extend([ceiling_of[k]] if k in ceiling_of else [])
     md = table(results, ceilings)
     if (per := real_table(results, ceiling_of)):
         md += "\n\nReal validation meshes, one by one:\n\n" + per
