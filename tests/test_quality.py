@@ -10,6 +10,31 @@ def _run(cat, mode, chamfer, seconds, used=40):
     return {"category": cat, "mode": mode, "chamfer_x1000": chamfer, "seconds": seconds, "frames_used": used, "frames": 40}
 
 
+def _fake_tools(calls: list, sim_seconds: float = 0.0):
+    """A stand-in for quality's ``_run``: dist-sim writes a scene's meta.json (after
+    ``sim_seconds``), dist-recon a report.json; each command is appended to ``calls``."""
+    import json
+    import threading
+    import time
+
+    lock = threading.Lock()
+
+    def run(cmd, log):
+        with lock:
+            calls.append(cmd)
+        out = Path(next(a for a in cmd if a.startswith(("out=", "workdir="))).split("=", 1)[1])
+        out.mkdir(parents=True, exist_ok=True)
+        if Path(cmd[0]).name == "dist-sim":
+            time.sleep(sim_seconds)
+            (out / "meta.json").write_text("{}")
+        else:
+            stages = {"optimize": {"mean_iou": 0.9}, "poses": {"frames_used": 40}, "ingest": {"frames": 40}}
+            (out / "report.json").write_text(json.dumps({"chamfer_x1000": 1.0, "stages": stages}))
+        return 0
+
+    return run
+
+
 def test_table_medians_and_ratios():
     runs = [_run("chair", "true cameras", c, s) for c, s in ((0.2, 100), (0.6, 300), (1.0, 200))]
     runs += [_run("chair", "COLMAP", c, 400, used=u) for c, u in ((0.9, 40), (0.3, 38), (0.66, 40))]
@@ -153,34 +178,18 @@ def test_masks_a_failed_fit_is_tried_again_on_a_rerun(tmp_path, monkeypatch):
 def test_two_priors_reaching_one_scene_at_once_simulate_it_once(tmp_path, monkeypatch):
     """Jobs of ``chair`` and ``chair_real`` side by side on the same scene: one dist-sim, two
     dist-recon runs into their own folders."""
-    import json
-    import threading
-    import time
     from concurrent.futures import ThreadPoolExecutor
 
     from pipeline.experiments import quality
     from pipeline.experiments.common import Shape
 
-    calls, lock = [], threading.Lock()
-
-    def run(cmd, log):
-        with lock:
-            calls.append(Path(cmd[0]).name)
-        out = Path(next(a for a in cmd if a.startswith(("out=", "workdir="))).split("=", 1)[1])
-        out.mkdir(parents=True, exist_ok=True)
-        if cmd[0].endswith("dist-sim"):
-            time.sleep(0.3)  # long enough for the other job to arrive meanwhile
-            (out / "meta.json").write_text("{}")
-        else:
-            stages = {"optimize": {"mean_iou": 0.9}, "poses": {"frames_used": 40}, "ingest": {"frames": 40}}
-            (out / "report.json").write_text(json.dumps({"chamfer_x1000": 1.0, "stages": stages}))
-        return 0
-
-    monkeypatch.setattr(quality, "_run", run)
+    calls = []
+    # the simulation long enough for the other job to arrive meanwhile
+    monkeypatch.setattr(quality, "_run", _fake_tools(calls, sim_seconds=0.3))
     shapes = [Shape(p, "chair", "chair-10000", ["shape.category=chair", "shape.seed=10000"]) for p in ("chair", "chair_real")]
     with ThreadPoolExecutor(2) as pool:
         res = list(pool.map(lambda sh: quality.one(sh, "true cameras", tmp_path, []), shapes))
-    assert sorted(calls) == ["dist-recon", "dist-recon", "dist-sim"]
+    assert sorted(Path(c[0]).name for c in calls) == ["dist-recon", "dist-recon", "dist-sim"]
     assert [r["category"] for r in res] == ["chair", "chair_real"] and all("error" not in r for r in res)
     assert (tmp_path / "runs" / "chair_real" / "chair-10000-given" / "quality.json").exists()
 
@@ -208,19 +217,7 @@ def test_a_prior_folder_runs_by_prior_dir_and_is_named_by_its_folder(tmp_path, m
     assert mine.prior_override() == f"prior_dir={folder.resolve()}" and stock.prior_override() == "prior=chair_real"
 
     cmds = []
-
-    def run(cmd, log):
-        cmds.append(cmd)
-        out = Path(next(a for a in cmd if a.startswith(("out=", "workdir="))).split("=", 1)[1])
-        out.mkdir(parents=True, exist_ok=True)
-        if Path(cmd[0]).name == "dist-sim":
-            (out / "meta.json").write_text("{}")
-        else:
-            stages = {"optimize": {"mean_iou": 0.9}, "poses": {"frames_used": 40}, "ingest": {"frames": 40}}
-            (out / "report.json").write_text(json.dumps({"chamfer_x1000": 0.25, "stages": stages}))
-        return 0
-
-    monkeypatch.setattr(quality, "_run", run)
+    monkeypatch.setattr(quality, "_run", _fake_tools(cmds))
     r = quality.one(mine, "true cameras", tmp_path / "work", [])
     recon = next(c for c in cmds if Path(c[0]).name == "dist-recon")
     assert f"prior_dir={folder.resolve()}" in recon and not any(a.startswith("prior=") for a in recon)
