@@ -86,6 +86,10 @@ class AlignConfig:
     views: int = 8
     image_side: int = 64
     hull_resolution: int = 64
+    # Carve with each mask dilated by a voxel's projected half-diagonal, so that a voxel the
+    # mask only partly covers is kept: parts thinner than a voxel (a tall table's legs) then
+    # stay in the hull that places the start. Off by default until the tables are rerun with it.
+    hull_dilate: bool = False
     resolution: int = 96  # marching cubes of the mean shape scoring the headings (IoU within 0.004 of a traced one)
 
 

@@ -274,7 +274,8 @@ def pixels_of(X: np.ndarray, K, R, t, size: tuple[int, int]):
     return np.where(ok, v, 0).astype(int), np.where(ok, u, 0).astype(int), ok, z
 
 
-def view_votes(X: np.ndarray, masks: np.ndarray, K, R, t, min_seen: int, whole: bool = False) -> np.ndarray:
+def view_votes(X: np.ndarray, masks: np.ndarray, K, R, t, min_seen: int, whole: bool = False,
+               hold: np.ndarray | None = None) -> np.ndarray:
     """The share [M] of the views that see each point X [M, 3] whose mask [N, H, W] holds it;
     0 where fewer than ``min_seen`` views see it (a point near the frames' edge that two views
     see and hold by chance is not evidence).
@@ -284,6 +285,8 @@ def view_votes(X: np.ndarray, masks: np.ndarray, K, R, t, min_seen: int, whole: 
     point: one outside its frame or behind it is then not the object. Without that, the space
     behind an object seen from one side (an arc of a handheld video) lies outside the frames of
     the views that would carve it: align's hull of a table grew to 2.9 times its width.
+    ``hold`` [N, H, W] (e.g. the masks dilated) decides holding in place of ``masks``, which
+    still decide whether a view sees the whole object.
     """
     held, seen = np.zeros(len(X), np.int32), np.zeros(len(X), np.int32)
     for i in range(len(masks)):
@@ -292,7 +295,7 @@ def view_votes(X: np.ndarray, masks: np.ndarray, K, R, t, min_seen: int, whole: 
         # An empty mask says nothing of where the object is (a frame panned away from it).
         inside = m.any() and not (m[0].any() or m[-1].any() or m[:, 0].any() or m[:, -1].any())
         seen += 1 if whole and inside else ok
-        held += ok & m[vi, ui]
+        held += ok & (m if hold is None else hold[i].astype(bool))[vi, ui]
     return np.where(seen >= min_seen, held / np.maximum(seen, 1), 0.0)
 
 

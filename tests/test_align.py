@@ -168,6 +168,31 @@ def test_the_hull_of_an_object_seen_from_one_side_is_carved_by_views_it_lies_out
     assert len(hull2) > 0.8 * len(hull)
 
 
+def test_a_dilated_carve_keeps_legs_thinner_than_its_voxels():
+    """A tall table on legs 1.2 pixels wide in its frames, from a full orbit (closed-form masks):
+    voxel centres rarely project onto such a leg in 90% of the views, so the plain carve keeps
+    the top alone (the start of a tall IKEA table sat on its top at 0.83 of its scale); carving
+    with each mask dilated by a voxel (``align.hull_dilate``) keeps the legs to the floor and
+    grows the hull by no more than about a voxel a side."""
+    legs = [A.Box((0.012, 0.55, 0.012), (x, -0.05, z)) for x in (-0.4, 0.4) for z in (-0.3, 0.3)]
+    table = A.Union(A.Box((0.45, 0.02, 0.35), (0.0, 0.52, 0.0)), *legs)
+    az = np.radians(np.arange(0, 360, 15))
+    eyes = [[3 * math.sin(a), 1.4, 3 * math.cos(a)] for a in az]
+    cams = dc.Camera.look_at(eyes, [0, 0, 0], [0, 1, 0], (150.0, 150.0, 60.0, 60.0), (120, 120), dtype=torch.float64)
+    from helpers import truth
+
+    masks = torch.isfinite(truth(table, cams)[0]).numpy()
+    plain, v0 = visual_hull(cams, masks, 48)
+    assert plain[:, 1].min() > 0.2, plain[:, 1].min()  # the legs are lost: the top alone (floor: -0.6)
+    hull, voxel = visual_hull(cams, masks, 48, dilate=True)
+    lo, hi = hull.min(0) - voxel / 2, hull.max(0) + voxel / 2
+    assert -0.7 < lo[1] < -0.55, lo  # down to the floor
+    # Elsewhere (the top's sides and height) the plain hull's box, grown by a voxel or two.
+    lo0, hi0 = plain.min(0) - v0 / 2, plain.max(0) + v0 / 2
+    grow = np.r_[lo0[[0, 2]] - lo[[0, 2]], hi - hi0] / np.r_[voxel[[0, 2]], voxel]
+    assert (grow > -0.5).all() and (grow < 2.5).all(), grow
+
+
 def _table():
     """A long low table normalised as DeepSDF's shapes are (bounding box centred, its
     half-diagonal 1 / 1.03): a top and four legs, closed-form boxes."""

@@ -53,20 +53,41 @@ NAME = "align"
 KEY_FIGURE = "best_iou"
 
 
-def _carve(cams: dc.Camera, masks: np.ndarray, lo: np.ndarray, hi: np.ndarray, res: int, agree: float):
+def _dilated(cams: dc.Camera, masks: np.ndarray, centre: np.ndarray, voxel: np.ndarray) -> np.ndarray:
+    """The masks [N, H, W] each dilated by the projected half-diagonal of a ``voxel`` [3] at
+    ``centre`` (pixels, rounded up): a voxel centre projects within that of any pixel the
+    voxel covers."""
+    import cv2
+
+    depth = np.linalg.norm(cams.centers.numpy() - centre, axis=1)
+    radius = np.ceil(cams.K[:, 0].numpy() * np.linalg.norm(voxel) / 2 / depth).astype(int)
+    out = np.empty_like(masks, dtype=np.uint8)
+    for i, (m, r) in enumerate(zip(masks, radius)):
+        k = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r + 1, 2 * r + 1))
+        out[i] = cv2.dilate(m.astype(np.uint8), k)
+    return out
+
+
+def _carve(cams: dc.Camera, masks: np.ndarray, lo: np.ndarray, hi: np.ndarray, res: int, agree: float,
+           dilate: bool = False):
     """Voxel centres of the box [lo, hi] inside the masks of >= ``agree`` of the views seeing them
-    (a view whose mask keeps off its frame's border sees every point: ``view_votes``)."""
+    (a view whose mask keeps off its frame's border sees every point: ``view_votes``); with
+    ``dilate``, inside the masks dilated by a voxel (``_dilated``): every voxel a mask touches."""
     axes = [np.linspace(lo[i], hi[i], res) for i in range(3)]
     pts = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
-    share = view_votes(pts, masks, cams.K.numpy(), cams.R.numpy(), cams.t.numpy(), max(2, cams.B // 2), whole=True)
-    return pts[share >= agree], (hi - lo) / (res - 1)
+    voxel = (hi - lo) / (res - 1)
+    hold = _dilated(cams, masks, (lo + hi) / 2, voxel) if dilate else None
+    share = view_votes(pts, masks, cams.K.numpy(), cams.R.numpy(), cams.t.numpy(), max(2, cams.B // 2),
+                       whole=True, hold=hold)
+    return pts[share >= agree], voxel
 
 
-def visual_hull(cams: dc.Camera, masks: np.ndarray, res: int = 64, agree: float = 0.9):
+def visual_hull(cams: dc.Camera, masks: np.ndarray, res: int = 64, agree: float = 0.9, dilate: bool = False):
     """Voxel centres [V, 3] of the masks' visual hull and the voxel size [3].
 
     A coarse carve of a generous cube around the point nearest the mask-centroid rays finds
-    the object; a second carve of its padded bounding box gives the resolution.
+    the object; a second carve of its padded bounding box gives the resolution. ``dilate``:
+    both carves keep every voxel the masks touch (``align.hull_dilate``).
     """
     cams = cams.to(dtype=torch.float64)
     H, W = cams.size
@@ -78,13 +99,13 @@ def visual_hull(cams: dc.Camera, masks: np.ndarray, res: int = 64, agree: float 
     c0 = nearest_point(o[:, 0].numpy(), d[:, 0].numpy())  # of the mask-centroid rays
     dist = np.linalg.norm(cams.centers.numpy() - c0, axis=1).mean()
     half = 1.5 * dist * max(W, H) / (2 * float(cams.K[:, 0].mean()))  # 1.5 half fields of view
-    pts, _ = _carve(cams, masks, c0 - half, c0 + half, 48, agree)
+    pts, _ = _carve(cams, masks, c0 - half, c0 + half, 48, agree, dilate)
     if len(pts) < 8:
         raise InputError("masks/", "the masks do not agree on any 3D region with these cameras "
                                    "(wrong poses, or masks of different objects?)")
     step = 2 * half / 47
     lo, hi = pts.min(0) - 2 * step, pts.max(0) + 2 * step
-    pts, voxel = _carve(cams, masks, lo, hi, res, agree)
+    pts, voxel = _carve(cams, masks, lo, hi, res, agree, dilate)
     return pts, voxel
 
 
@@ -298,7 +319,8 @@ def _align(cfg, workdir: Path) -> dict:
     unsure = read_unsure(workdir)
     # Unsure pixels (estimated masks: the gap down to the ground) count as object in the carve,
     # so that the hull and the similarity reach the ground, and as nothing in the IoU.
-    hull, voxel = visual_hull(cams, masks if unsure is None else masks | unsure, cfg.align.hull_resolution)
+    hull, voxel = visual_hull(cams, masks if unsure is None else masks | unsure, cfg.align.hull_resolution,
+                               dilate=cfg.align.hull_dilate)
     up = up_direction(cams)
     R_up = dc.rotation_y_to(up)
 
