@@ -279,6 +279,9 @@ def test_an_option_at_its_neutral_value_leaves_the_keys_as_they_were():
     three = tables.resolved_runs(tables.VIDEO_BASE, m, ["optim.start_trials=3"], ["chair"])
     assert three["runs"]["dist_mask"]["optim"]["start_trials"] == 3
     assert tables.settings_key(three) != tables.settings_key(plain)
+    assert "hull_dilate" not in plain["runs"]["dist_mask"]["align"]  # align.hull_dilate: off is neutral too
+    dilated = tables.resolved_runs(tables.VIDEO_BASE, m, ["align.hull_dilate=true"], ["chair"])
+    assert tables.settings_key(dilated) != tables.settings_key(plain)
     # the committed record's keys hold (made before the option existed)
     rec = json.loads((Path(__file__).resolve().parents[1] / "docs" / "tables" / "video.json").read_text())
     keys = tables.method_keys(tables.VIDEO_BASE, tables.VIDEO_METHODS, [], [],

@@ -158,7 +158,8 @@ def settings_key(*parts) -> str:
 # did before they existed, they are left out of its key, so that a new option, off by default,
 # does not make every recorded row stale (the video table: about 5 h to make again here).
 # (section, its fields, "at these values the fields change nothing")
-NEUTRAL = [("optim", ("start_trials", "start_trial_steps"), lambda s: s["start_trials"] <= 1)]
+NEUTRAL = [("optim", ("start_trials", "start_trial_steps"), lambda s: s["start_trials"] <= 1),
+           ("align", ("hull_dilate",), lambda s: not s["hull_dilate"])]
 
 
 def without_neutral(settings: dict) -> dict:
